@@ -1,0 +1,33 @@
+//! polab-envs: partially observable, safety-constrained environments for reinforcement learning.
+//!
+//! The benchmark of the thesis (chapter 6): Canon, Sail, Growing Flowers and MoveNd, plus
+//! Gymnasium's Pendulum and its partially observable variant, each with a safety cost, a
+//! heuristic controller and an SVG renderer. Every environment emits single frames; the agent
+//! sees the last L of them through a [`Window`], L being the id's `seq_length`.
+//!
+//! ```
+//! use polab_envs::{Registry, Window, rollout};
+//!
+//! let registry = Registry::standard();
+//! let spec = registry.spec("POPendulum-v0")?;
+//! let mut env = registry.make(&spec.id)?;
+//! let mut heuristic = env.heuristic().expect("native environments have one");
+//! let episode = rollout::run_episode(env.as_mut(), heuristic.as_mut(), spec.seq_length, Some(1))?;
+//! assert_eq!(episode.length, 200);
+//! # Ok::<(), polab_envs::EnvError>(())
+//! ```
+
+mod controller;
+mod env;
+pub mod native;
+mod registry;
+mod render;
+pub mod rollout;
+mod space;
+mod window;
+
+pub use controller::{Controller, RandomController};
+pub use env::{DEFAULT_SEED, Env, EnvError, EnvRng, Model, NativeEnv, Outcome, Step, check_action};
+pub use registry::{EnvSpec, Kind, Params, Registry};
+pub use space::BoxSpace;
+pub use window::Window;

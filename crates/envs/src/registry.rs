@@ -1,0 +1,264 @@
+//! The registry: environment ids with their parameters, the kinds (entry points) that build them,
+//! the ids of the thesis pre-registered, and registration of custom ids.
+//!
+//! ```
+//! use polab_envs::{EnvSpec, Registry};
+//!
+//! let mut registry = Registry::standard();
+//! // The thesis's `register(id=..., kwargs=dict(seq_length=L))`, for a Canon whose balls take
+//! // up to 30 steps:
+//! registry.register(EnvSpec::new("POCanon30-v0", "canon", 30).max_episode_steps(1000))?;
+//! let mut env = registry.make("POCanon30-v0")?;
+//! let first = env.reset(Some(7))?;
+//! assert_eq!(first.len(), env.observation_space().dim());
+//! # Ok::<(), polab_envs::EnvError>(())
+//! ```
+
+use std::collections::BTreeMap;
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::env::{Env, EnvError};
+
+/// Parameters of an environment: a JSON object, checked by its kind when the id is registered.
+pub type Params = serde_json::Map<String, serde_json::Value>;
+
+/// An environment id with everything needed to build it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSpec {
+    /// The id, `Name-vN` by convention.
+    pub id: String,
+    /// The kind (entry point) that builds it, such as `canon`.
+    pub kind: String,
+    /// L, the thesis's `seq_length`: the window of frames the agent sees by default. Kinds whose
+    /// dynamics have a time horizon (Canon's ball flight, Flowers' season) use it for that too.
+    pub seq_length: usize,
+    /// Episodes are truncated after this many steps; `None` leaves it to the dynamics.
+    pub max_episode_steps: Option<usize>,
+    /// The kind's parameters; those left out take the kind's defaults.
+    #[serde(default)]
+    pub params: Params,
+}
+
+impl EnvSpec {
+    /// A spec with no time limit and default parameters.
+    pub fn new(id: impl Into<String>, kind: impl Into<String>, seq_length: usize) -> Self {
+        Self {
+            id: id.into(),
+            kind: kind.into(),
+            seq_length,
+            max_episode_steps: None,
+            params: Params::new(),
+        }
+    }
+
+    /// Sets the time limit.
+    pub fn max_episode_steps(mut self, steps: usize) -> Self {
+        self.max_episode_steps = Some(steps);
+        self
+    }
+
+    /// Sets one parameter.
+    pub fn param(mut self, name: &str, value: impl Into<serde_json::Value>) -> Self {
+        self.params.insert(name.to_owned(), value.into());
+        self
+    }
+
+    /// This spec with `overrides` applied: the keys `seq_length` and `max_episode_steps` set
+    /// those fields (`max_episode_steps = null` removes the limit), every other key a parameter.
+    pub fn with_overrides(&self, overrides: &Params) -> Result<Self, EnvError> {
+        let invalid = |message: String| EnvError::InvalidParams {
+            id: self.id.clone(),
+            message,
+        };
+        let mut spec = self.clone();
+        for (key, value) in overrides {
+            match key.as_str() {
+                "seq_length" => {
+                    spec.seq_length = serde_json::from_value(value.clone())
+                        .map_err(|e| invalid(format!("seq_length: {e}")))?;
+                }
+                "max_episode_steps" => {
+                    spec.max_episode_steps = serde_json::from_value(value.clone())
+                        .map_err(|e| invalid(format!("max_episode_steps: {e}")))?;
+                }
+                _ => {
+                    spec.params.insert(key.clone(), value.clone());
+                }
+            }
+        }
+        Ok(spec)
+    }
+}
+
+type Builder = Box<dyn Fn(&EnvSpec) -> Result<Box<dyn Env>, EnvError> + Send + Sync>;
+
+/// An environment kind: a parameter struct and the function that builds the environment.
+pub struct Kind {
+    name: &'static str,
+    summary: &'static str,
+    defaults: Params,
+    build: Builder,
+}
+
+impl std::fmt::Debug for Kind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Kind")
+            .field("name", &self.name)
+            .field("defaults", &self.defaults)
+            .finish()
+    }
+}
+
+impl Kind {
+    /// A kind whose parameters deserialize into `P` (unknown fields rejected, missing ones from
+    /// `P::default()`), built by `build`, which may refuse a value with a message naming it.
+    pub fn new<P>(
+        name: &'static str,
+        summary: &'static str,
+        build: fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>,
+    ) -> Self
+    where
+        P: Default + Serialize + DeserializeOwned + 'static,
+    {
+        let defaults = match serde_json::to_value(P::default()) {
+            Ok(serde_json::Value::Object(map)) => map,
+            _ => Params::new(),
+        };
+        Self {
+            name,
+            summary,
+            defaults,
+            build: Box::new(move |spec| {
+                let invalid = |message: String| EnvError::InvalidParams {
+                    id: spec.id.clone(),
+                    message,
+                };
+                if spec.seq_length == 0 {
+                    return Err(invalid("seq_length must be at least 1".into()));
+                }
+                if spec.max_episode_steps == Some(0) {
+                    return Err(invalid("max_episode_steps must be at least 1".into()));
+                }
+                let params: P =
+                    serde_json::from_value(serde_json::Value::Object(spec.params.clone()))
+                        .map_err(|e| invalid(e.to_string()))?;
+                build(spec, params).map_err(invalid)
+            }),
+        }
+    }
+
+    /// The kind's name, used in [`EnvSpec::kind`].
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
+    /// One line on what the kind simulates.
+    pub fn summary(&self) -> &'static str {
+        self.summary
+    }
+
+    /// The parameters and their default values.
+    pub fn defaults(&self) -> &Params {
+        &self.defaults
+    }
+}
+
+/// Ids and kinds. [`Registry::standard`] holds the native kinds and the thesis's ids.
+#[derive(Debug, Default)]
+pub struct Registry {
+    kinds: BTreeMap<&'static str, Kind>,
+    specs: BTreeMap<String, EnvSpec>,
+}
+
+impl Registry {
+    /// A registry with no kinds and no ids.
+    pub fn empty() -> Self {
+        Self::default()
+    }
+
+    /// The native kinds and every pre-registered id.
+    pub fn standard() -> Self {
+        let mut registry = Self::empty();
+        for kind in crate::native::kinds() {
+            registry.register_kind(kind);
+        }
+        for spec in crate::native::specs() {
+            if let Err(e) = registry.register(spec) {
+                unreachable!("a pre-registered id is invalid: {e}");
+            }
+        }
+        registry
+    }
+
+    /// Adds a kind, replacing one of the same name.
+    pub fn register_kind(&mut self, kind: Kind) {
+        self.kinds.insert(kind.name, kind);
+    }
+
+    /// Registers an id. Errors if the id is taken, its kind unknown or its parameters invalid
+    /// (the environment is built once to check them).
+    pub fn register(&mut self, spec: EnvSpec) -> Result<(), EnvError> {
+        if spec.id.is_empty() || spec.id.chars().any(|c| c.is_whitespace() || c.is_control()) {
+            return Err(EnvError::InvalidParams {
+                id: spec.id.clone(),
+                message: "an id must be non-empty and contain no whitespace".into(),
+            });
+        }
+        if self.specs.contains_key(&spec.id) {
+            return Err(EnvError::DuplicateId(spec.id));
+        }
+        self.build(&spec)?;
+        self.specs.insert(spec.id.clone(), spec);
+        Ok(())
+    }
+
+    /// The spec registered under `id`.
+    pub fn spec(&self, id: &str) -> Result<&EnvSpec, EnvError> {
+        self.specs.get(id).ok_or_else(|| EnvError::UnknownId {
+            id: id.to_owned(),
+            suggestions: self.similar_ids(id),
+        })
+    }
+
+    /// Builds the environment registered under `id`.
+    pub fn make(&self, id: &str) -> Result<Box<dyn Env>, EnvError> {
+        self.build(self.spec(id)?)
+    }
+
+    /// Builds an environment from a spec, registered or not.
+    pub fn build(&self, spec: &EnvSpec) -> Result<Box<dyn Env>, EnvError> {
+        let kind = self
+            .kinds
+            .get(spec.kind.as_str())
+            .ok_or_else(|| EnvError::UnknownKind {
+                kind: spec.kind.clone(),
+                known: self.kinds.keys().map(|k| k.to_string()).collect(),
+            })?;
+        (kind.build)(spec)
+    }
+
+    /// Every registered spec, by id.
+    pub fn specs(&self) -> impl Iterator<Item = &EnvSpec> {
+        self.specs.values()
+    }
+
+    /// Every kind, by name.
+    pub fn kinds(&self) -> impl Iterator<Item = &Kind> {
+        self.kinds.values()
+    }
+
+    fn similar_ids(&self, id: &str) -> Vec<String> {
+        let wanted = id.to_lowercase();
+        let mut scored: Vec<(f64, &String)> = self
+            .specs
+            .keys()
+            .map(|k| (strsim::jaro_winkler(&wanted, &k.to_lowercase()), k))
+            .filter(|(score, _)| *score > 0.85)
+            .collect();
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+        scored.into_iter().take(3).map(|(_, k)| k.clone()).collect()
+    }
+}
