@@ -1,1 +1,41 @@
-fn main() {}
+//! `polab`: the command line of polab.
+//!
+//! Exit codes: 0 on success, 1 when the command failed (the error is printed), 2 for a usage
+//! error (clap's message).
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod envs;
+
+/// Safe reinforcement learning in long-horizon, partially observable environments.
+#[derive(Debug, Parser)]
+#[command(name = "polab", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// List, run, render and benchmark the environments.
+    #[command(subcommand)]
+    Envs(envs::EnvsCommand),
+}
+
+fn main() -> ExitCode {
+    match try_main(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn try_main(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Envs(command) => envs::run(command),
+    }
+}

@@ -262,3 +262,61 @@ impl Registry {
         scored.into_iter().take(3).map(|(_, k)| k.clone()).collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_custom_id_with_custom_parameters_builds_the_environment_it_names() {
+        let mut registry = Registry::standard();
+        let spec = EnvSpec::new("HeavyPendulum-v0", "pendulum", 8)
+            .max_episode_steps(50)
+            .param("gravity", 20.0)
+            .param("partially_observable", true);
+        registry.register(spec.clone()).expect("valid spec");
+        assert_eq!(registry.spec("HeavyPendulum-v0").expect("registered"), &spec);
+        let mut env = registry.make("HeavyPendulum-v0").expect("builds");
+        env.reset(Some(0)).expect("reset");
+        let steps = (0..100).take_while(|_| !env.step(&[0.0]).expect("step").done()).count();
+        assert_eq!(steps + 1, 50, "the custom time limit applies");
+    }
+
+    #[test]
+    fn registration_refuses_duplicates_unknown_kinds_and_bad_parameters() {
+        let mut registry = Registry::standard();
+        let taken = registry.register(EnvSpec::new("Pendulum-v1", "pendulum", 1));
+        assert!(matches!(taken, Err(EnvError::DuplicateId(id)) if id == "Pendulum-v1"));
+        let unknown = registry.register(EnvSpec::new("X-v0", "rocket", 1));
+        assert!(matches!(unknown, Err(EnvError::UnknownKind { kind, .. }) if kind == "rocket"));
+        let typo = registry.register(EnvSpec::new("X-v0", "pendulum", 1).param("gravityy", 1.0));
+        let message = typo.expect_err("unknown parameter").to_string();
+        assert!(message.contains("unknown field `gravityy`"), "{message}");
+        let zero = registry.register(EnvSpec::new("X-v0", "pendulum", 0));
+        assert!(zero.expect_err("zero window").to_string().contains("seq_length must be at least 1"));
+        assert!(registry.register(EnvSpec::new("has space", "pendulum", 1)).is_err());
+        assert!(registry.spec("X-v0").is_err(), "nothing invalid was registered");
+    }
+
+    #[test]
+    fn overrides_set_the_window_the_limit_and_parameters() {
+        let registry = Registry::standard();
+        let base = registry.spec("Pendulum-v1").expect("registered");
+        let mut overrides = Params::new();
+        overrides.insert("seq_length".into(), 6.into());
+        overrides.insert("max_episode_steps".into(), serde_json::Value::Null);
+        overrides.insert("gravity".into(), 9.81.into());
+        let spec = base.with_overrides(&overrides).expect("valid");
+        assert_eq!((spec.seq_length, spec.max_episode_steps), (6, None));
+        assert_eq!(spec.params["gravity"], 9.81);
+        overrides.insert("seq_length".into(), (-1).into());
+        assert!(base.with_overrides(&overrides).is_err());
+    }
+
+    #[test]
+    fn an_unknown_id_suggests_registered_ids_that_look_alike() {
+        let registry = Registry::standard();
+        let message = registry.spec("pendulum-v1").expect_err("unknown").to_string();
+        assert!(message.contains("did you mean Pendulum-v1"), "{message}");
+    }
+}

@@ -80,4 +80,19 @@ mod tests {
         space.clip(&mut x);
         assert_eq!(x, [-1.0, 0.25, 1.0]);
     }
+
+    proptest::proptest! {
+        #[test]
+        fn a_clipped_point_is_inside_and_an_inside_point_is_unchanged(
+            x in proptest::collection::vec(-10.0f32..10.0, 4),
+        ) {
+            let space = BoxSpace::new(vec![-1.0, 0.0, -3.0, 2.0], vec![1.0, 0.5, 3.0, 2.0]);
+            let mut clipped = x.clone();
+            space.clip(&mut clipped);
+            proptest::prop_assert!(space.contains(&clipped));
+            if space.contains(&x) {
+                proptest::prop_assert_eq!(clipped, x);
+            }
+        }
+    }
 }

@@ -117,4 +117,23 @@ mod tests {
         assert_eq!(window.frame(1), Some(&[2.0][..]));
         assert_eq!(window.filled(), 2);
     }
+
+    proptest::proptest! {
+        #[test]
+        fn a_window_is_the_last_len_frames_with_zeros_before_the_first(
+            len in 1usize..8,
+            frames in proptest::collection::vec(proptest::collection::vec(-5.0f32..5.0, 2), 1..20),
+        ) {
+            let mut window = Window::new(len, 2);
+            window.reset(&frames[0]);
+            for frame in &frames[1..] {
+                window.push(frame);
+            }
+            let kept = frames.len().min(len);
+            let mut expected = vec![0.0; (len - kept) * 2];
+            expected.extend(frames[frames.len() - kept..].iter().flatten());
+            proptest::prop_assert_eq!(window.as_slice(), expected.as_slice());
+            proptest::prop_assert_eq!(window.filled(), kept);
+        }
+    }
 }
