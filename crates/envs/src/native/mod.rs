@@ -2,14 +2,15 @@
 
 use crate::registry::{EnvSpec, Kind};
 
+pub mod canon;
 pub mod pendulum;
 
 /// Every native kind.
 pub(crate) fn kinds() -> Vec<Kind> {
-    vec![pendulum::kind()]
+    vec![canon::kind(), pendulum::kind()]
 }
 
 /// Every pre-registered id.
 pub(crate) fn specs() -> Vec<EnvSpec> {
-    [pendulum::specs()].concat()
+    [canon::specs(), pendulum::specs()].concat()
 }
