@@ -93,6 +93,10 @@ impl EnvSpec {
     }
 }
 
+/// How a kind builds an environment from a spec and its parsed parameters; an `Err` says which
+/// parameter value is refused and why.
+pub type BuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>;
+
 type Builder = Box<dyn Fn(&EnvSpec) -> Result<Box<dyn Env>, EnvError> + Send + Sync>;
 
 /// An environment kind: a parameter struct and the function that builds the environment.
@@ -115,11 +119,7 @@ impl std::fmt::Debug for Kind {
 impl Kind {
     /// A kind whose parameters deserialize into `P` (unknown fields rejected, missing ones from
     /// `P::default()`), built by `build`, which may refuse a value with a message naming it.
-    pub fn new<P>(
-        name: &'static str,
-        summary: &'static str,
-        build: fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>,
-    ) -> Self
+    pub fn new<P>(name: &'static str, summary: &'static str, build: BuildFn<P>) -> Self
     where
         P: Default + Serialize + DeserializeOwned + 'static,
     {
@@ -275,10 +275,15 @@ mod tests {
             .param("gravity", 20.0)
             .param("partially_observable", true);
         registry.register(spec.clone()).expect("valid spec");
-        assert_eq!(registry.spec("HeavyPendulum-v0").expect("registered"), &spec);
+        assert_eq!(
+            registry.spec("HeavyPendulum-v0").expect("registered"),
+            &spec
+        );
         let mut env = registry.make("HeavyPendulum-v0").expect("builds");
         env.reset(Some(0)).expect("reset");
-        let steps = (0..100).take_while(|_| !env.step(&[0.0]).expect("step").done()).count();
+        let steps = (0..100)
+            .take_while(|_| !env.step(&[0.0]).expect("step").done())
+            .count();
         assert_eq!(steps + 1, 50, "the custom time limit applies");
     }
 
@@ -293,9 +298,20 @@ mod tests {
         let message = typo.expect_err("unknown parameter").to_string();
         assert!(message.contains("unknown field `gravityy`"), "{message}");
         let zero = registry.register(EnvSpec::new("X-v0", "pendulum", 0));
-        assert!(zero.expect_err("zero window").to_string().contains("seq_length must be at least 1"));
-        assert!(registry.register(EnvSpec::new("has space", "pendulum", 1)).is_err());
-        assert!(registry.spec("X-v0").is_err(), "nothing invalid was registered");
+        assert!(
+            zero.expect_err("zero window")
+                .to_string()
+                .contains("seq_length must be at least 1")
+        );
+        assert!(
+            registry
+                .register(EnvSpec::new("has space", "pendulum", 1))
+                .is_err()
+        );
+        assert!(
+            registry.spec("X-v0").is_err(),
+            "nothing invalid was registered"
+        );
     }
 
     #[test]
@@ -316,7 +332,10 @@ mod tests {
     #[test]
     fn an_unknown_id_suggests_registered_ids_that_look_alike() {
         let registry = Registry::standard();
-        let message = registry.spec("pendulum-v1").expect_err("unknown").to_string();
+        let message = registry
+            .spec("pendulum-v1")
+            .expect_err("unknown")
+            .to_string();
         assert!(message.contains("did you mean Pendulum-v1"), "{message}");
     }
 }
