@@ -3,13 +3,14 @@
 use crate::registry::{EnvSpec, Kind};
 
 pub mod pendulum;
+pub mod sail;
 
 /// Every native kind.
 pub(crate) fn kinds() -> Vec<Kind> {
-    vec![pendulum::kind()]
+    vec![pendulum::kind(), sail::kind()]
 }
 
 /// Every pre-registered id.
 pub(crate) fn specs() -> Vec<EnvSpec> {
-    [pendulum::specs()].concat()
+    [pendulum::specs(), sail::specs()].concat()
 }
