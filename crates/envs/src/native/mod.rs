@@ -3,14 +3,16 @@
 use crate::registry::{EnvSpec, Kind};
 
 pub mod canon;
+pub mod flowers;
 pub mod pendulum;
+pub mod sail;
 
 /// Every native kind.
 pub(crate) fn kinds() -> Vec<Kind> {
-    vec![canon::kind(), pendulum::kind()]
+    vec![canon::kind(), flowers::kind(), pendulum::kind(), sail::kind()]
 }
 
 /// Every pre-registered id.
 pub(crate) fn specs() -> Vec<EnvSpec> {
-    [canon::specs(), pendulum::specs()].concat()
+    [canon::specs(), flowers::specs(), pendulum::specs(), sail::specs()].concat()
 }
