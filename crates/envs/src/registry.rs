@@ -16,6 +16,7 @@
 
 use std::collections::BTreeMap;
 
+use indexmap::IndexMap;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -170,7 +171,8 @@ impl Kind {
 #[derive(Debug, Default)]
 pub struct Registry {
     kinds: BTreeMap<&'static str, Kind>,
-    specs: BTreeMap<String, EnvSpec>,
+    /// In registration order, so listings follow the thesis's families and lengths.
+    specs: IndexMap<String, EnvSpec>,
 }
 
 impl Registry {
@@ -240,7 +242,7 @@ impl Registry {
         (kind.build)(spec)
     }
 
-    /// Every registered spec, by id.
+    /// Every registered spec, in registration order.
     pub fn specs(&self) -> impl Iterator<Item = &EnvSpec> {
         self.specs.values()
     }
