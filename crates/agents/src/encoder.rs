@@ -1,0 +1,280 @@
+//! Encoders over the observation window (thesis 5.1): the layers that turn a window of L frames
+//! into features, shared in shape by the actor and the critics (never in weights).
+//!
+//! Every network is a [`Sequence`] part followed by a [`Dense`] stack. The sequence part is
+//! what the config's `kind` selects: the flattened window (MLP), the last output of an LSTM or
+//! GRU, or wide multi-head self-attention. In the critics the action joins between the two, so a
+//! recurrent or attention layer sees only the observations (thesis 5.1, "Networks").
+
+use burn::module::Param;
+use burn::nn::{Gru, GruConfig, Identity, Initializer, Linear, LinearConfig, Lstm, LstmConfig};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, softmax};
+use serde::{Deserialize, Serialize};
+
+/// Which sequence layer reads the window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderKind {
+    /// The window flattened into one vector, then dense layers.
+    Mlp,
+    /// An LSTM over the window; its last output feeds the dense layers.
+    Lstm,
+    /// A GRU over the window; its last output feeds the dense layers.
+    Gru,
+    /// Wide multi-head self-attention over the window, then dense layers.
+    Attention,
+}
+
+/// How the attention encoder tells frames apart (attention itself is permutation invariant).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PositionEmbedding {
+    /// Sinusoidal, as Vaswani et al. (2017).
+    Fixed,
+    /// A learned L x H table.
+    Learned,
+    /// None: the zero padding at episode starts is then the only clue to order.
+    None,
+}
+
+/// The architecture of every network of an agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// The sequence layer: `mlp`, `lstm`, `gru` or `attention`.
+    pub kind: EncoderKind,
+    /// Width of every hidden layer, recurrent ones included (thesis table A.2: 32 to 256).
+    pub hidden: usize,
+    /// Dense ReLU layers after the sequence layer (for `mlp`, all of its layers). The thesis's
+    /// recurrent and attention networks replace the MLP's first dense layer, so an MLP of 3
+    /// layers compares with a GRU or attention network of 2.
+    pub layers: usize,
+    /// Attention heads C, each as wide as a frame (attention only).
+    pub heads: usize,
+    /// Position embedding (attention only).
+    pub position: PositionEmbedding,
+    /// Concatenate the input window to the attention output, a residual link (attention only).
+    pub residual: bool,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            kind: EncoderKind::Mlp,
+            hidden: 256,
+            layers: 2,
+            heads: 2,
+            position: PositionEmbedding::Fixed,
+            residual: false,
+        }
+    }
+}
+
+impl EncoderConfig {
+    /// Checks the values a user can get wrong, naming the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.hidden == 0 {
+            return Err("encoder.hidden must be at least 1".into());
+        }
+        if self.layers == 0 && self.kind == EncoderKind::Mlp {
+            return Err("encoder.layers must be at least 1 for an mlp".into());
+        }
+        if self.kind == EncoderKind::Attention && self.heads == 0 {
+            return Err("encoder.heads must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// The sequence part of a network.
+///
+/// # Shapes
+/// `[batch, L, H] -> [batch, features]`, `features` from [`Sequence::features`].
+#[derive(Module, Debug)]
+#[allow(clippy::large_enum_variant)]
+pub enum Sequence {
+    /// The flattened window.
+    Flatten(Identity),
+    /// An LSTM; its output at the newest frame.
+    Lstm(Lstm),
+    /// A GRU; its output at the newest frame.
+    Gru(Gru),
+    /// Wide multi-head self-attention, flattened.
+    Attention(WideAttention),
+}
+
+impl Sequence {
+    /// The sequence part `config` describes, for windows of `len` frames of `dim` features.
+    pub fn new(config: &EncoderConfig, len: usize, dim: usize, device: &Device) -> Self {
+        match config.kind {
+            EncoderKind::Mlp => Self::Flatten(Identity),
+            EncoderKind::Lstm => Self::Lstm(LstmConfig::new(dim, config.hidden, true).init(device)),
+            EncoderKind::Gru => Self::Gru(GruConfig::new(dim, config.hidden, true).init(device)),
+            EncoderKind::Attention => Self::Attention(WideAttention::new(config, len, dim, device)),
+        }
+    }
+
+    /// Width of the output for windows of `len` frames of `dim` features.
+    pub fn features(config: &EncoderConfig, len: usize, dim: usize) -> usize {
+        match config.kind {
+            EncoderKind::Mlp => len * dim,
+            EncoderKind::Lstm | EncoderKind::Gru => config.hidden,
+            EncoderKind::Attention => len * dim * if config.residual { 2 } else { 1 },
+        }
+    }
+
+    /// # Shapes
+    /// `[batch, L, H] -> [batch, features]`
+    pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
+        let [batch, len, _] = window.dims();
+        match self {
+            Self::Flatten(_) => window.flatten(1, 2),
+            Self::Lstm(lstm) => {
+                let (outputs, _) = lstm.forward(window, None);
+                last_step(outputs, batch, len)
+            }
+            Self::Gru(gru) => last_step(gru.forward(window, None), batch, len),
+            Self::Attention(attention) => attention.forward(window),
+        }
+    }
+}
+
+/// The newest step of a recurrent layer's outputs. `narrow` keeps one slice of the sequence, so
+/// its gradient is a single scatter, not one zero tensor per step.
+fn last_step(outputs: Tensor<3>, batch: usize, len: usize) -> Tensor<2> {
+    let hidden = outputs.dims()[2];
+    outputs.narrow(1, len - 1, 1).reshape([batch, hidden])
+}
+
+/// Multi-head self-attention whose every head is as wide as a frame (thesis 5.1.3, "wide"
+/// attention): query, key and value projections `H -> H` per head, `C` heads, their outputs
+/// concatenated and projected back to `H`. Burn's `MultiHeadAttention` splits `d_model` across
+/// heads instead, so it cannot express this.
+///
+/// # Shapes
+/// `[batch, L, H] -> [batch, L * H]` (`[batch, 2 L H]` with the residual link)
+#[derive(Module, Debug)]
+pub struct WideAttention {
+    /// All heads' query, key and value projections as one `H -> 3 C H` layer.
+    qkv: Linear,
+    /// `C H -> H`.
+    output: Linear,
+    /// Added to the window before attention; `None` without a position embedding.
+    position: Option<Param<Tensor<2>>>,
+    /// The fixed sinusoidal table, a constant rather than a parameter.
+    fixed_position: Option<Tensor<2>>,
+    heads: usize,
+    residual: bool,
+}
+
+impl WideAttention {
+    /// The attention layer `config` describes for windows of `len` frames of `dim` features.
+    pub fn new(config: &EncoderConfig, len: usize, dim: usize, device: &Device) -> Self {
+        let heads = config.heads;
+        let (position, fixed_position) = match config.position {
+            PositionEmbedding::Learned => (
+                Some(
+                    Initializer::Normal {
+                        mean: 0.0,
+                        std: 0.02,
+                    }
+                    .init([len, dim], device),
+                ),
+                None,
+            ),
+            PositionEmbedding::Fixed => (None, Some(sinusoidal_table(len, dim, device))),
+            PositionEmbedding::None => (None, None),
+        };
+        Self {
+            qkv: LinearConfig::new(dim, 3 * heads * dim).init(device),
+            output: LinearConfig::new(heads * dim, dim).init(device),
+            position,
+            fixed_position,
+            heads,
+            residual: config.residual,
+        }
+    }
+
+    /// # Shapes
+    /// `[batch, L, H] -> [batch, L * H]` (`[batch, 2 L H]` with the residual link)
+    pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
+        let [batch, len, dim] = window.dims();
+        let heads = self.heads;
+        let mut x = window.clone();
+        if let Some(table) = &self.position {
+            x = x + table.val().unsqueeze_dim(0);
+        }
+        if let Some(table) = &self.fixed_position {
+            x = x + table.clone().unsqueeze_dim(0);
+        }
+        // [B, L, 3CH] -> [B, 3C, L, H]: one matmul per projection for all heads at once.
+        let qkv = self
+            .qkv
+            .forward(x)
+            .reshape([batch, len, 3 * heads, dim])
+            .swap_dims(1, 2);
+        let q = qkv.clone().narrow(1, 0, heads);
+        let k = qkv.clone().narrow(1, heads, heads);
+        let v = qkv.narrow(1, 2 * heads, heads);
+        let scores = q.matmul(k.swap_dims(2, 3)) / (dim as f64).sqrt();
+        let attended = softmax(scores, 3).matmul(v); // [B, C, L, H]
+        let merged = attended.swap_dims(1, 2).reshape([batch, len, heads * dim]);
+        let out = self.output.forward(merged).flatten(1, 2);
+        if self.residual {
+            Tensor::cat(vec![out, window.flatten(1, 2)], 1)
+        } else {
+            out
+        }
+    }
+}
+
+/// The sinusoidal position table of Vaswani et al. (2017), `[len, dim]`; works for odd `dim`
+/// (Burn's `PositionalEncoding` needs an even one, and frames here are often 3 wide).
+fn sinusoidal_table(len: usize, dim: usize, device: &Device) -> Tensor<2> {
+    let mut table = Vec::with_capacity(len * dim);
+    for pos in 0..len {
+        for i in 0..dim {
+            let rate = 10_000f64.powf((2 * (i / 2)) as f64 / dim as f64);
+            let angle = pos as f64 / rate;
+            table.push(if i % 2 == 0 { angle.sin() } else { angle.cos() } as f32);
+        }
+    }
+    Tensor::from_data(TensorData::new(table, [len, dim]), device)
+}
+
+/// Dense ReLU layers, then a linear output layer.
+///
+/// # Shapes
+/// `[batch, input] -> [batch, output]`
+#[derive(Module, Debug)]
+pub struct Dense {
+    hidden: Vec<Linear>,
+    out: Linear,
+}
+
+impl Dense {
+    /// `layers` hidden layers of `width`, then `input`/`width -> output`.
+    pub fn new(input: usize, width: usize, layers: usize, output: usize, device: &Device) -> Self {
+        let mut hidden = Vec::with_capacity(layers);
+        let mut from = input;
+        for _ in 0..layers {
+            hidden.push(LinearConfig::new(from, width).init(device));
+            from = width;
+        }
+        Self {
+            hidden,
+            out: LinearConfig::new(from, output).init(device),
+        }
+    }
+
+    /// # Shapes
+    /// `[batch, input] -> [batch, output]`
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let x = self
+            .hidden
+            .iter()
+            .fold(x, |x, layer| relu(layer.forward(x)));
+        self.out.forward(x)
+    }
+}

@@ -1,0 +1,14 @@
+//! polab-agents: safety-aware soft actor-critic with sequence encoders (thesis chapter 5), on
+//! Burn. CPU through Burn's flex backend by default; the GPU through wgpu with the `wgpu`
+//! feature, the same code on another device.
+
+pub mod duals;
+pub mod encoder;
+pub mod networks;
+pub mod replay;
+pub mod sac;
+mod target;
+
+pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
+pub use replay::{Batch, ReplayBuffer};
+pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateError, UpdateStats};

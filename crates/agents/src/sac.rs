@@ -1,0 +1,507 @@
+//! Safety-aware soft actor-critic (thesis algorithm 1): SAC (Haarnoja et al. 2018b) with twin
+//! cost critics and a Lagrange multiplier sigma on the cost constraint.
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::duals::{Alpha, CostLimitSchedule, Sigma, discounted_limit};
+use crate::encoder::EncoderConfig;
+use crate::networks::{Actor, TwinQ};
+use crate::replay::Batch;
+use crate::target::polyak;
+
+/// Every setting of the learner. Defaults follow the thesis's appendix A where it gives one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    /// The networks' architecture.
+    pub encoder: EncoderConfig,
+    /// Discount factor gamma (0.99, table A.1).
+    pub gamma: f64,
+    /// Target smoothing coefficient tau (0.005, table A.1).
+    pub tau: f64,
+    /// Transitions per gradient step (256, table A.1).
+    pub batch_size: usize,
+    /// Adam learning rate of the actor and all critics (0.001, table A.2).
+    pub learning_rate: f64,
+    /// Adam's epsilon (1e-8 as in PyTorch; Burn's own default is 1e-5).
+    pub adam_epsilon: f64,
+    /// Initial entropy temperature alpha.
+    pub initial_alpha: f64,
+    /// `true`: alpha is tuned towards the target entropy -|A|; `false`: fixed at `initial_alpha`.
+    pub tune_alpha: bool,
+    /// Learning rate of log alpha.
+    pub alpha_learning_rate: f64,
+    /// The episodic cost limit d; `None` trains unconstrained, with no cost critics.
+    pub cost_limit: Option<f64>,
+    /// Optionally start from a looser limit and tighten to `cost_limit` (thesis 7.9).
+    pub cost_limit_schedule: Option<CostLimitSchedule>,
+    /// Initial safety temperature sigma.
+    pub initial_sigma: f64,
+    /// Learning rate of sigma, in sigma per unit of cost-critic excess per update.
+    pub sigma_learning_rate: f64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            encoder: EncoderConfig::default(),
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            learning_rate: 1e-3,
+            adam_epsilon: 1e-8,
+            initial_alpha: 1.0,
+            tune_alpha: true,
+            alpha_learning_rate: 1e-3,
+            cost_limit: None,
+            cost_limit_schedule: None,
+            initial_sigma: 0.0,
+            sigma_learning_rate: 1e-3,
+        }
+    }
+}
+
+impl SacConfig {
+    /// Checks every value, naming the field at fault.
+    pub fn validate(&self) -> Result<(), String> {
+        self.encoder.validate()?;
+        let in_unit = |name: &str, v: f64| {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{name} must lie in [0, 1], got {v}"))
+            }
+        };
+        let positive = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} must be a positive number, got {v}"))
+            }
+        };
+        in_unit("gamma", self.gamma)?;
+        in_unit("tau", self.tau)?;
+        positive("learning_rate", self.learning_rate)?;
+        positive("adam_epsilon", self.adam_epsilon)?;
+        positive("initial_alpha", self.initial_alpha)?;
+        positive("alpha_learning_rate", self.alpha_learning_rate)?;
+        positive("sigma_learning_rate", self.sigma_learning_rate)?;
+        if self.batch_size == 0 {
+            return Err("batch_size must be at least 1".into());
+        }
+        if !(self.initial_sigma.is_finite() && self.initial_sigma >= 0.0) {
+            return Err(format!(
+                "initial_sigma must be >= 0, got {}",
+                self.initial_sigma
+            ));
+        }
+        if let Some(d) = self.cost_limit
+            && !(d.is_finite() && d >= 0.0)
+        {
+            return Err(format!("cost_limit must be a non-negative number, got {d}"));
+        }
+        if let Some(s) = &self.cost_limit_schedule {
+            let Some(d) = self.cost_limit else {
+                return Err("cost_limit_schedule needs a cost_limit".into());
+            };
+            if s.start.is_nan() || s.start < d {
+                return Err(format!(
+                    "cost_limit_schedule.start must be >= cost_limit ({d}), got {}",
+                    s.start
+                ));
+            }
+            if s.shape == crate::duals::ScheduleShape::Exponential
+                && s.start.is_finite()
+                && d <= 0.0
+            {
+                return Err(
+                    "an exponential cost_limit_schedule needs a positive cost_limit".into(),
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The sizes a learner is built for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    /// Window length L.
+    pub len: usize,
+    /// Features per frame H.
+    pub obs: usize,
+    /// Action components |A|.
+    pub action: usize,
+    /// Steps of an episode, to turn the episodic cost limit into the critic's (see
+    /// [`discounted_limit`]).
+    pub horizon: usize,
+}
+
+/// What one gradient step measured.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Mean squared TD error of the twin Q networks (summed over the two).
+    pub q_loss: f64,
+    /// The same for the twin cost critics (0 when unconstrained).
+    pub cost_q_loss: f64,
+    /// The actor's Lagrangian loss (equation 5.9).
+    pub actor_loss: f64,
+    /// Policy entropy estimate, `-mean log pi`.
+    pub entropy: f64,
+    /// Entropy temperature after the step.
+    pub alpha: f64,
+    /// Safety temperature after the step.
+    pub sigma: f64,
+    /// Mean `min(Q1, Q2)` of the policy's actions.
+    pub q_mean: f64,
+    /// Mean pessimistic cost estimate `max(Qc1, Qc2)` of the policy's actions.
+    pub cost_q_mean: f64,
+    /// The discounted threshold sigma compared the cost estimate with.
+    pub cost_threshold: f64,
+}
+
+/// Why a gradient step was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum UpdateError {
+    /// A loss was NaN or infinite; no parameter was changed by the step.
+    #[error(
+        "the {which} loss is {value} (not finite) at update {update}; the networks were left as they were"
+    )]
+    NonFiniteLoss {
+        /// Which loss.
+        which: &'static str,
+        /// Its value.
+        value: f64,
+        /// The update's number.
+        update: u64,
+    },
+}
+
+/// The cost critics and their dual, present only under a cost limit.
+struct Safety {
+    critic: TwinQ,
+    target: TwinQ,
+    optim: ModuleOptimizer,
+    sigma: Sigma,
+    limit: f64,
+}
+
+/// The learner: networks, targets, optimizers and dual variables.
+pub struct Sac {
+    config: SacConfig,
+    dims: Dims,
+    device: Device,
+    actor: Actor,
+    critic: TwinQ,
+    target: TwinQ,
+    actor_optim: ModuleOptimizer,
+    critic_optim: ModuleOptimizer,
+    safety: Option<Safety>,
+    alpha: Alpha,
+    updates: u64,
+}
+
+impl std::fmt::Debug for Sac {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sac")
+            .field("dims", &self.dims)
+            .field("updates", &self.updates)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Parameter counts of the networks (thesis figure 7.12).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct ParamCounts {
+    /// The actor.
+    pub actor: usize,
+    /// Both Q networks.
+    pub critics: usize,
+    /// Both cost critics (0 when unconstrained).
+    pub cost_critics: usize,
+}
+
+impl Sac {
+    /// A learner with freshly initialised networks on `device`, a base (non-autodiff) device;
+    /// gradients are taken on its autodiff twin. Seed the device first for reproducible weights.
+    pub fn new(config: SacConfig, dims: Dims, device: &Device) -> Result<Self, String> {
+        config.validate()?;
+        let base = device.clone();
+        let ad = base.clone().autodiff();
+        let optim = || {
+            AdamConfig::new()
+                .with_epsilon(config.adam_epsilon as f32)
+                .init()
+        };
+        let twin = || TwinQ::new(&config.encoder, dims.len, dims.obs, dims.action, &ad);
+        let critic = twin();
+        let safety = config.cost_limit.map(|d| {
+            let critic = twin();
+            Safety {
+                target: critic.valid(),
+                critic,
+                optim: optim(),
+                sigma: Sigma::new(config.initial_sigma),
+                limit: d,
+            }
+        });
+        Ok(Self {
+            actor: Actor::new(&config.encoder, dims.len, dims.obs, dims.action, &ad),
+            target: critic.valid(),
+            critic,
+            actor_optim: optim(),
+            critic_optim: optim(),
+            safety,
+            alpha: Alpha::new(
+                config.initial_alpha,
+                config.tune_alpha,
+                -(dims.action as f64),
+            ),
+            updates: 0,
+            config,
+            dims,
+            device: base,
+        })
+    }
+
+    /// The sizes the learner was built for.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SacConfig {
+        &self.config
+    }
+
+    /// Gradient steps taken so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The entropy temperature.
+    pub fn alpha(&self) -> f64 {
+        self.alpha.value()
+    }
+
+    /// The safety temperature (0 when unconstrained).
+    pub fn sigma(&self) -> f64 {
+        self.safety.as_ref().map_or(0.0, |s| s.sigma.value())
+    }
+
+    /// Parameter counts per network.
+    pub fn param_counts(&self) -> ParamCounts {
+        ParamCounts {
+            actor: self.actor.num_params(),
+            critics: self.critic.num_params(),
+            cost_critics: self.safety.as_ref().map_or(0, |s| s.critic.num_params()),
+        }
+    }
+
+    fn window_tensor(&self, data: &[f32], rows: usize) -> Tensor<3> {
+        Tensor::from_data(
+            TensorData::new(data.to_vec(), [rows, self.dims.len, self.dims.obs]),
+            &self.device,
+        )
+    }
+
+    fn column(&self, data: &[f32]) -> Tensor<2> {
+        Tensor::from_data(
+            TensorData::new(data.to_vec(), [data.len(), 1]),
+            &self.device,
+        )
+    }
+
+    fn noise(&self, rows: usize, rng: &mut impl Rng) -> Tensor<2> {
+        let values: Vec<f32> = (0..rows * self.dims.action)
+            .map(|_| rng.sample(StandardNormal))
+            .collect();
+        Tensor::from_data(
+            TensorData::new(values, [rows, self.dims.action]),
+            &self.device,
+        )
+    }
+
+    /// Actions for `rows` windows (`[rows, L, H]` row-major): sampled from the policy when
+    /// `explore`, else the deterministic `tanh(mean)`.
+    pub fn act(&self, windows: &[f32], rows: usize, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
+        let actor = self.actor.valid();
+        let window = self.window_tensor(windows, rows);
+        let action = if explore {
+            actor.sample(window, self.noise(rows, rng)).action
+        } else {
+            actor.deterministic(window)
+        };
+        action
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("the actor outputs f32")
+    }
+
+    /// The critic's cost threshold at environment step `step`.
+    fn cost_threshold(&self, d: f64, step: u64) -> f64 {
+        let episodic = self
+            .config
+            .cost_limit_schedule
+            .map_or(d, |s| s.limit_at(d, step));
+        discounted_limit(episodic, self.config.gamma, self.dims.horizon)
+    }
+
+    /// One gradient step on `batch` (algorithm 1's inner loop): the critics, the cost critics,
+    /// the actor, then alpha and sigma, then the targets. `step` is the environment step, for
+    /// the cost-limit schedule. On a non-finite loss nothing is changed.
+    pub fn update(
+        &mut self,
+        batch: &Batch,
+        step: u64,
+        rng: &mut impl Rng,
+    ) -> Result<UpdateStats, UpdateError> {
+        let rows = batch.size;
+        let gamma = self.config.gamma;
+        let lr = self.config.learning_rate;
+        let alpha = self.alpha.value();
+        let window = self.window_tensor(&batch.windows, rows);
+        let next_window = self.window_tensor(&batch.next_windows, rows);
+        let action = Tensor::from_data(
+            TensorData::new(batch.actions.clone(), [rows, self.dims.action]),
+            &self.device,
+        );
+        let not_done = self.column(&batch.not_done);
+        let check = |which: &'static str, value: f64, update: u64| {
+            if value.is_finite() {
+                Ok(value)
+            } else {
+                Err(UpdateError::NonFiniteLoss {
+                    which,
+                    value,
+                    update,
+                })
+            }
+        };
+
+        // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') - alpha log pi(a'|s')),
+        // a' ~ pi(s'). A truncated step keeps not_done = 1: its s' is a real state to bootstrap from.
+        let next = self
+            .actor
+            .valid()
+            .sample(next_window.clone(), self.noise(rows, rng));
+        let (t1, t2) = self
+            .target
+            .forward(next_window.clone(), next.action.clone());
+        let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
+        let y = self.column(&batch.rewards) + not_done.clone() * soft_next * gamma;
+
+        // Critic loss: mean squared TD error of both Q networks.
+        let (q1, q2) = self
+            .critic
+            .forward(window.clone().autodiff(), action.clone().autodiff());
+        let y = y.autodiff();
+        let q_loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
+        let q_loss_value = check("critic", scalar(&q_loss), self.updates)?;
+
+        // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic about cost
+        // as the thesis's negated "safety bonus" with clipped double Q is.
+        let cost_step = match &self.safety {
+            Some(safety) => {
+                let (c1, c2) = safety.target.forward(next_window, next.action);
+                let yc =
+                    (self.column(&batch.costs) + not_done * c1.max_pair(c2) * gamma).autodiff();
+                let (qc1, qc2) = safety
+                    .critic
+                    .forward(window.clone().autodiff(), action.autodiff());
+                let loss =
+                    (qc1 - yc.clone()).powi_scalar(2).mean() + (qc2 - yc).powi_scalar(2).mean();
+                let value = check("cost critic", scalar(&loss), self.updates)?;
+                Some((loss, value))
+            }
+            None => None,
+        };
+
+        // Actor loss (equation 5.9): alpha log pi - min Q + sigma max Qc, with frozen critics
+        // (their gradients flow to the action, not to their weights).
+        let window = window.autodiff();
+        let sample = self
+            .actor
+            .sample(window.clone(), self.noise(rows, rng).autodiff());
+        let (p1, p2) = self
+            .critic
+            .clone()
+            .no_grad()
+            .forward(window.clone(), sample.action.clone());
+        let q_pi = p1.min_pair(p2);
+        let mut actor_loss = sample.log_prob.clone() * alpha - q_pi.clone();
+        let cost_pi = self.safety.as_ref().map(|safety| {
+            let (c1, c2) = safety
+                .critic
+                .clone()
+                .no_grad()
+                .forward(window, sample.action.clone());
+            c1.max_pair(c2)
+        });
+        if let (Some(cost_pi), Some(safety)) = (&cost_pi, &self.safety) {
+            actor_loss = actor_loss + cost_pi.clone() * safety.sigma.value();
+        }
+        let actor_loss = actor_loss.mean();
+        let actor_loss_value = check("actor", scalar(&actor_loss), self.updates)?;
+
+        // Every loss is finite: apply the steps.
+        let grads = GradientsParams::from_grads(q_loss.backward(), &self.critic);
+        self.critic = self.critic_optim.step(lr, self.critic.clone(), grads);
+        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
+        self.actor = self.actor_optim.step(lr, self.actor.clone(), grads);
+
+        let mean_log_prob = scalar(&sample.log_prob.mean());
+        self.alpha
+            .update(mean_log_prob, self.config.alpha_learning_rate);
+        self.target = polyak(
+            std::mem::replace(&mut self.target, self.critic.valid()),
+            &self.critic,
+            self.config.tau,
+        );
+
+        let mut stats = UpdateStats {
+            q_loss: q_loss_value,
+            actor_loss: actor_loss_value,
+            entropy: -mean_log_prob,
+            alpha: self.alpha.value(),
+            q_mean: scalar(&q_pi.mean()),
+            ..UpdateStats::default()
+        };
+        if let (Some((loss, value)), Some(cost_pi)) = (cost_step, cost_pi) {
+            let threshold = self
+                .safety
+                .as_ref()
+                .map_or(0.0, |s| self.cost_threshold(s.limit, step));
+            let safety = self
+                .safety
+                .as_mut()
+                .expect("cost critics exist under a cost limit");
+            let grads = GradientsParams::from_grads(loss.backward(), &safety.critic);
+            safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
+            let cost_q_mean = scalar(&cost_pi.mean());
+            safety
+                .sigma
+                .update(cost_q_mean, threshold, self.config.sigma_learning_rate);
+            safety.target = polyak(
+                std::mem::replace(&mut safety.target, safety.critic.valid()),
+                &safety.critic,
+                self.config.tau,
+            );
+            stats.cost_q_loss = value;
+            stats.cost_q_mean = cost_q_mean;
+            stats.cost_threshold = threshold;
+            stats.sigma = safety.sigma.value();
+        }
+        self.updates += 1;
+        Ok(stats)
+    }
+}
+
+/// The value of a one-element tensor.
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone().into_scalar::<f32>() as f64
+}
