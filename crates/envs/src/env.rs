@@ -91,6 +91,10 @@ pub enum EnvError {
     /// The environment cannot do what was asked (rendering a bridged environment, say).
     #[error("{0}")]
     Unsupported(String),
+    /// The Gymnasium bridge failed: Python or Gymnasium is missing, the environment raised, or
+    /// its Python process exited. The text says which, and what to install.
+    #[error("Gymnasium bridge: {0}")]
+    Bridge(String),
 }
 
 fn did_you_mean(suggestions: &[String]) -> String {

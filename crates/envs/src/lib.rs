@@ -2,7 +2,9 @@
 //!
 //! The benchmark of the thesis (chapter 6): Canon, Sail, Growing Flowers and MoveNd, plus
 //! Gymnasium's Pendulum and its partially observable variant, each with a safety cost, a
-//! heuristic controller and an SVG renderer. Every environment emits single frames; the agent
+//! heuristic controller and an SVG renderer; and, through the [`bridge`] to a Python subprocess,
+//! any Gymnasium environment (`gym:HalfCheetah-v5`) and the thesis's HalfCheetah wrappers
+//! (`HalfCheetahCost-v0`, `POHalfCheetah-v0`). Every environment emits single frames; the agent
 //! sees the last L of them through a [`Window`], L being the id's `seq_length`.
 //!
 //! ```
@@ -17,6 +19,7 @@
 //! # Ok::<(), polab_envs::EnvError>(())
 //! ```
 
+pub mod bridge;
 mod controller;
 mod env;
 pub mod native;

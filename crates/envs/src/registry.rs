@@ -98,12 +98,15 @@ impl EnvSpec {
 pub type BuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>;
 
 type Builder = Box<dyn Fn(&EnvSpec) -> Result<Box<dyn Env>, EnvError> + Send + Sync>;
+type Checker = Box<dyn Fn(&EnvSpec) -> Result<(), EnvError> + Send + Sync>;
 
 /// An environment kind: a parameter struct and the function that builds the environment.
 pub struct Kind {
     name: &'static str,
     summary: &'static str,
     defaults: Params,
+    /// What registering an id runs to refuse invalid parameters.
+    check: Checker,
     build: Builder,
 }
 
@@ -116,37 +119,80 @@ impl std::fmt::Debug for Kind {
     }
 }
 
+/// The parameters of `spec` as `P`, after the checks every kind shares.
+fn parse<P: DeserializeOwned>(spec: &EnvSpec) -> Result<P, EnvError> {
+    let invalid = |message: String| EnvError::InvalidParams {
+        id: spec.id.clone(),
+        message,
+    };
+    if spec.seq_length == 0 {
+        return Err(invalid("seq_length must be at least 1".into()));
+    }
+    if spec.max_episode_steps == Some(0) {
+        return Err(invalid("max_episode_steps must be at least 1".into()));
+    }
+    serde_json::from_value(serde_json::Value::Object(spec.params.clone()))
+        .map_err(|e| invalid(e.to_string()))
+}
+
+fn defaults<P: Default + Serialize>() -> Params {
+    match serde_json::to_value(P::default()) {
+        Ok(serde_json::Value::Object(map)) => map,
+        _ => Params::new(),
+    }
+}
+
 impl Kind {
     /// A kind whose parameters deserialize into `P` (unknown fields rejected, missing ones from
     /// `P::default()`), built by `build`, which may refuse a value with a message naming it.
+    /// Registering an id builds it once, so every refusal shows at registration.
     pub fn new<P>(name: &'static str, summary: &'static str, build: BuildFn<P>) -> Self
     where
         P: Default + Serialize + DeserializeOwned + 'static,
     {
-        let defaults = match serde_json::to_value(P::default()) {
-            Ok(serde_json::Value::Object(map)) => map,
-            _ => Params::new(),
+        let make = move |spec: &EnvSpec| {
+            let params: P = parse(spec)?;
+            build(spec, params).map_err(|message| EnvError::InvalidParams {
+                id: spec.id.clone(),
+                message,
+            })
         };
         Self {
             name,
             summary,
-            defaults,
-            build: Box::new(move |spec| {
-                let invalid = |message: String| EnvError::InvalidParams {
-                    id: spec.id.clone(),
-                    message,
-                };
-                if spec.seq_length == 0 {
-                    return Err(invalid("seq_length must be at least 1".into()));
-                }
-                if spec.max_episode_steps == Some(0) {
-                    return Err(invalid("max_episode_steps must be at least 1".into()));
-                }
-                let params: P =
-                    serde_json::from_value(serde_json::Value::Object(spec.params.clone()))
-                        .map_err(|e| invalid(e.to_string()))?;
-                build(spec, params).map_err(invalid)
-            }),
+            defaults: defaults::<P>(),
+            check: Box::new(move |spec| make(spec).map(drop)),
+            build: Box::new(make),
+        }
+    }
+
+    /// A kind whose environments live outside this process (the Gymnasium bridge), so building
+    /// one is costly and can fail for reasons other than its parameters. Registering an id only
+    /// parses its parameters and runs `check`, which may refuse a value with a message naming it;
+    /// `build`'s errors are returned as they are.
+    pub fn external<P>(
+        name: &'static str,
+        summary: &'static str,
+        check: fn(&P) -> Result<(), String>,
+        build: fn(&EnvSpec, P) -> Result<Box<dyn Env>, EnvError>,
+    ) -> Self
+    where
+        P: Default + Serialize + DeserializeOwned + 'static,
+    {
+        let parse_checked = move |spec: &EnvSpec| -> Result<P, EnvError> {
+            let params: P = parse(spec)?;
+            check(&params).map_err(|message| EnvError::InvalidParams {
+                id: spec.id.clone(),
+                message,
+            })?;
+            Ok(params)
+        };
+        Self {
+            name,
+            summary,
+            defaults: defaults::<P>(),
+            check: Box::new(move |spec| parse_checked(spec).map(drop)),
+            build: Box::new(move |spec| build(spec, parse_checked(spec)?)),
         }
     }
 
@@ -179,13 +225,14 @@ impl Registry {
         Self::default()
     }
 
-    /// The native kinds and every pre-registered id.
+    /// The native kinds, the Gymnasium bridge's, and every pre-registered id.
     pub fn standard() -> Self {
         let mut registry = Self::empty();
         for kind in crate::native::kinds() {
             registry.register_kind(kind);
         }
-        for spec in crate::native::specs() {
+        registry.register_kind(crate::bridge::kind());
+        for spec in [crate::native::specs(), crate::bridge::specs()].concat() {
             if let Err(e) = registry.register(spec) {
                 unreachable!("a pre-registered id is invalid: {e}");
             }
@@ -198,8 +245,10 @@ impl Registry {
         self.kinds.insert(kind.name, kind);
     }
 
-    /// Registers an id. Errors if the id is taken, its kind unknown or its parameters invalid
-    /// (the environment is built once to check them).
+    /// Registers an id. Errors if the id is taken or has the `gym:` prefix (those resolve by
+    /// themselves), its kind is unknown or its parameters invalid (native environments are
+    /// built once to check them; bridged ones only have their parameters checked, as building
+    /// one starts Python).
     pub fn register(&mut self, spec: EnvSpec) -> Result<(), EnvError> {
         if spec.id.is_empty() || spec.id.chars().any(|c| c.is_whitespace() || c.is_control()) {
             return Err(EnvError::InvalidParams {
@@ -207,37 +256,55 @@ impl Registry {
                 message: "an id must be non-empty and contain no whitespace".into(),
             });
         }
+        if spec.id.starts_with(crate::bridge::PREFIX) {
+            return Err(EnvError::InvalidParams {
+                id: spec.id.clone(),
+                message: format!(
+                    "ids starting with `{}` name Gymnasium environments and need no registration",
+                    crate::bridge::PREFIX
+                ),
+            });
+        }
         if self.specs.contains_key(&spec.id) {
             return Err(EnvError::DuplicateId(spec.id));
         }
-        self.build(&spec)?;
+        (self.kind(&spec)?.check)(&spec)?;
         self.specs.insert(spec.id.clone(), spec);
         Ok(())
     }
 
-    /// The spec registered under `id`.
-    pub fn spec(&self, id: &str) -> Result<&EnvSpec, EnvError> {
-        self.specs.get(id).ok_or_else(|| EnvError::UnknownId {
-            id: id.to_owned(),
-            suggestions: self.similar_ids(id),
-        })
+    /// The spec registered under `id`; for a `gym:` id, such as `gym:HalfCheetah-v5`, the spec
+    /// of that Gymnasium environment (kind `gym`, `seq_length` 1, Gymnasium's time limit).
+    pub fn spec(&self, id: &str) -> Result<EnvSpec, EnvError> {
+        if let Some(resolved) = crate::bridge::resolve(id) {
+            return resolved;
+        }
+        self.specs
+            .get(id)
+            .cloned()
+            .ok_or_else(|| EnvError::UnknownId {
+                id: id.to_owned(),
+                suggestions: self.similar_ids(id),
+            })
     }
 
-    /// Builds the environment registered under `id`.
+    /// Builds the environment registered under `id` (or the Gymnasium one a `gym:` id names).
     pub fn make(&self, id: &str) -> Result<Box<dyn Env>, EnvError> {
-        self.build(self.spec(id)?)
+        self.build(&self.spec(id)?)
     }
 
     /// Builds an environment from a spec, registered or not.
     pub fn build(&self, spec: &EnvSpec) -> Result<Box<dyn Env>, EnvError> {
-        let kind = self
-            .kinds
+        (self.kind(spec)?.build)(spec)
+    }
+
+    fn kind(&self, spec: &EnvSpec) -> Result<&Kind, EnvError> {
+        self.kinds
             .get(spec.kind.as_str())
             .ok_or_else(|| EnvError::UnknownKind {
                 kind: spec.kind.clone(),
                 known: self.kinds.keys().map(|k| k.to_string()).collect(),
-            })?;
-        (kind.build)(spec)
+            })
     }
 
     /// Every registered spec, by id.
@@ -275,10 +342,7 @@ mod tests {
             .param("gravity", 20.0)
             .param("partially_observable", true);
         registry.register(spec.clone()).expect("valid spec");
-        assert_eq!(
-            registry.spec("HeavyPendulum-v0").expect("registered"),
-            &spec
-        );
+        assert_eq!(registry.spec("HeavyPendulum-v0").expect("registered"), spec);
         let mut env = registry.make("HeavyPendulum-v0").expect("builds");
         env.reset(Some(0)).expect("reset");
         let steps = (0..100)
@@ -337,5 +401,59 @@ mod tests {
             .expect_err("unknown")
             .to_string();
         assert!(message.contains("did you mean Pendulum-v1"), "{message}");
+    }
+
+    #[test]
+    fn a_gym_id_resolves_without_registration_to_one_frame_of_that_environment() {
+        let registry = Registry::standard();
+        let spec = registry.spec("gym:HalfCheetah-v5").expect("resolves");
+        assert_eq!(
+            (spec.kind.as_str(), spec.seq_length, spec.max_episode_steps),
+            ("gym", 1, None)
+        );
+        assert_eq!(spec.params["id"], "HalfCheetah-v5");
+        assert!(registry.spec("gym:").is_err());
+        assert!(registry.specs().all(|s| !s.id.starts_with("gym:")));
+    }
+
+    #[test]
+    fn gym_ids_cannot_be_registered_and_gym_parameters_are_checked_without_python() {
+        let mut registry = Registry::standard();
+        let prefixed = registry.register(EnvSpec::new("gym:Mine-v0", "gym", 1));
+        assert!(
+            prefixed
+                .expect_err("reserved prefix")
+                .to_string()
+                .contains("need no registration")
+        );
+        // A spec of the gym kind registers from its parameters alone: no interpreter is started,
+        // so it is accepted even for an id Gymnasium does not have; building it would fail.
+        registry
+            .register(EnvSpec::new("Later-v0", "gym", 2).param("id", "NotInstalled-v9"))
+            .expect("parameters are valid");
+        let empty_keep = registry.register(
+            EnvSpec::new("X-v0", "gym", 1)
+                .param("id", "HalfCheetah-v5")
+                .param("keep", Vec::<usize>::new()),
+        );
+        assert!(
+            empty_keep
+                .expect_err("empty keep")
+                .to_string()
+                .contains("keep must list")
+        );
+        let no_id = registry.register(EnvSpec::new("X-v0", "gym", 1));
+        assert!(
+            no_id
+                .expect_err("no id")
+                .to_string()
+                .contains("id must name")
+        );
+        let typo = registry.register(EnvSpec::new("X-v0", "gym", 1).param("kwarg", "{}"));
+        assert!(
+            typo.expect_err("typo")
+                .to_string()
+                .contains("unknown field `kwarg`")
+        );
     }
 }

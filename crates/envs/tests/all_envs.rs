@@ -1,7 +1,8 @@
 //! Properties every registered environment must have: determinism, observations inside their
-//! bounds, a heuristic better than chance, and clear errors for bad actions.
+//! bounds, clear errors for bad actions, and for native ones a heuristic better than chance and
+//! an SVG renderer. The bridged ids (HalfCheetah) need Python with Gymnasium: see `bridge.rs`.
 
-use polab_envs::{Env, EnvError, RandomController, Registry, Window, rollout};
+use polab_envs::{Env, EnvError, RandomController, Registry, Window, bridge, rollout};
 use rand::{Rng, SeedableRng};
 
 /// Runs `steps` steps of seeded random actions (resetting at episode ends) and returns every
@@ -102,9 +103,10 @@ fn the_heuristic_beats_the_random_policy_on_every_native_environment() {
     let registry = Registry::standard();
     for spec in registry.specs() {
         let mut env = registry.make(&spec.id).expect("make");
-        let mut heuristic = env
-            .heuristic()
-            .expect("native environments have a heuristic");
+        let Some(mut heuristic) = env.heuristic() else {
+            assert_eq!(spec.kind, bridge::KIND, "{} has no heuristic", spec.id);
+            continue;
+        };
         let mean = |episodes: Vec<rollout::Episode>| {
             rollout::Summary::of(episodes.iter().map(|e| e.ret))
                 .expect("episodes")
@@ -181,11 +183,19 @@ fn bad_actions_are_errors_and_leave_the_episode_untouched() {
 }
 
 #[test]
-fn every_native_environment_renders_an_svg_document() {
+fn every_native_environment_renders_an_svg_document_and_bridged_ones_say_they_cannot() {
     let registry = Registry::standard();
     for spec in registry.specs() {
         let mut env = registry.make(&spec.id).expect("make");
         env.reset(Some(0)).expect("reset");
+        if spec.kind == bridge::KIND {
+            assert!(
+                matches!(env.render_svg(), Err(EnvError::Unsupported(_))),
+                "{}",
+                spec.id
+            );
+            continue;
+        }
         let svg = env.render_svg().expect("render");
         assert!(
             svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
