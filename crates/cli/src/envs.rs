@@ -6,7 +6,9 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use polab_envs::rollout::{self, Summary};
-use polab_envs::{Controller, Env, EnvSpec, Params, RandomController, Registry, Window};
+use polab_envs::{
+    Controller, Env, EnvError, EnvSpec, Params, RandomController, Registry, Window, bridge,
+};
 use rand::{Rng, SeedableRng};
 
 #[derive(Debug, Subcommand)]
@@ -54,8 +56,12 @@ pub enum EnvsCommand {
         out: PathBuf,
     },
     /// Environment steps per second, one thread, random actions, for each id.
+    ///
+    /// Bridged ids (`gym:...`, HalfCheetah) include the Python subprocess and its pipe. Without
+    /// ids, every registered one is measured, and bridged ones that cannot start (no Python or
+    /// no Gymnasium) are skipped with a note; an id named explicitly must start.
     Bench {
-        /// Ids to measure; all registered ids when none is given.
+        /// Ids to measure, `gym:` ids included; all registered ids when none is given.
         ids: Vec<String>,
         /// Seconds of stepping per environment.
         #[arg(long, default_value_t = 1.0)]
@@ -66,7 +72,8 @@ pub enum EnvsCommand {
 /// Which environment, with optional parameter overrides.
 #[derive(Debug, Args)]
 pub struct EnvArgs {
-    /// A registered id, such as POCanon16-v0 (`polab envs list`).
+    /// A registered id, such as POCanon16-v0 (`polab envs list`), or a Gymnasium id with the
+    /// `gym:` prefix, such as gym:HalfCheetah-v5 (its keyword arguments: `--param kwargs={...}`).
     id: String,
     /// Override a parameter, `seq_length` or `max_episode_steps`: `--param level=\"hard\"`.
     /// The value is read as JSON, or taken as a string when it is not JSON.
@@ -165,12 +172,19 @@ fn controller(env: &dyn Env, policy: Policy, seed: u64) -> Box<dyn Controller> {
 fn list(registry: &Registry, json: bool) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     for spec in registry.specs() {
-        let env = registry.build(spec)?;
-        rows.push((
-            spec,
-            env.observation_space().dim(),
-            env.action_space().dim(),
-        ));
+        // The sizes of a bridged id come from Gymnasium: without it, the id is still listed.
+        let (obs, act) = match registry.build(spec) {
+            Ok(env) => (
+                Some(env.observation_space().dim()),
+                Some(env.action_space().dim()),
+            ),
+            Err(EnvError::Bridge(message)) if spec.kind == bridge::KIND => {
+                eprintln!("{}: sizes unknown: {}", spec.id, first_line(&message));
+                (None, None)
+            }
+            Err(e) => return Err(e.into()),
+        };
+        rows.push((spec, obs, act));
     }
     if json {
         let rows: Vec<_> = rows
@@ -184,7 +198,9 @@ fn list(registry: &Registry, json: bool) -> anyhow::Result<()> {
         "{:<22} {:<9} {:>4} {:>4} {:>5} {:>6}",
         "id", "kind", "obs", "act", "L", "steps"
     );
+    let or_unknown = |n: Option<usize>| n.map_or("?".to_owned(), |n| n.to_string());
     for (spec, obs, act) in rows {
+        let (obs, act) = (or_unknown(obs), or_unknown(act));
         let steps = spec
             .max_episode_steps
             .map_or("-".to_owned(), |s| s.to_string());
@@ -291,6 +307,7 @@ fn bench(registry: &Registry, ids: Vec<String>, seconds: f64) -> anyhow::Result<
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds must be a positive number");
     }
+    let skip_unavailable = ids.is_empty();
     let ids: Vec<String> = if ids.is_empty() {
         registry.specs().map(|s| s.id.clone()).collect()
     } else {
@@ -300,7 +317,14 @@ fn bench(registry: &Registry, ids: Vec<String>, seconds: f64) -> anyhow::Result<
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
     println!("{:<22} {:>14} {:>10}", "id", "steps/s", "ns/step");
     for id in ids {
-        let mut env = registry.make(&id)?;
+        let mut env = match registry.make(&id) {
+            Ok(env) => env,
+            Err(EnvError::Bridge(message)) if skip_unavailable => {
+                eprintln!("{id}: skipped: {}", first_line(&message));
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
         let dim = env.action_space().dim();
         let actions: Vec<f32> = (0..4096 * dim)
             .map(|_| rng.random_range(-1.0..=1.0))
@@ -324,4 +348,9 @@ fn bench(registry: &Registry, ids: Vec<String>, seconds: f64) -> anyhow::Result<
         );
     }
     Ok(())
+}
+
+/// The first line of a bridge error: the rest is the helper's stderr, too long for a note.
+fn first_line(message: &str) -> &str {
+    message.lines().next().unwrap_or(message)
 }

@@ -60,6 +60,14 @@ def main():
         )
         return
     try:
+        import mujoco
+
+        # Without a handler MuJoCo appends its warnings to MUJOCO_LOG.TXT in the working
+        # directory, which is the user's: send them to stderr with the rest instead.
+        mujoco.set_mju_user_warning(lambda text: print(f"MuJoCo warning: {text}", file=sys.stderr))
+    except ImportError:
+        pass
+    try:
         kwargs = dict(config["kwargs"])
         if config["max_episode_steps"] is not None:
             kwargs["max_episode_steps"] = config["max_episode_steps"]

@@ -42,6 +42,7 @@
 //! Truncation is Gymnasium's: its registered time limit, or `max_episode_steps` when the spec
 //! sets one (passed to `gymnasium.make`).
 
+use std::cmp::Ordering;
 use std::collections::VecDeque;
 use std::ffi::{OsStr, OsString};
 use std::io::{BufReader, ErrorKind, Read, Write};
@@ -155,7 +156,10 @@ impl BridgeEnv {
         params: &GymParams,
         max_episode_steps: Option<usize>,
     ) -> Result<Self, EnvError> {
-        params.check().map_err(EnvError::Bridge)?;
+        params.check().map_err(|message| EnvError::InvalidParams {
+            id: format!("{PREFIX}{}", params.id),
+            message,
+        })?;
         let config = serde_json::json!({
             "id": params.id,
             "kwargs": params.kwargs,
@@ -195,7 +199,7 @@ impl BridgeEnv {
             stdin,
             stdout: BufReader::new(stdout),
             stderr: tail,
-            name: format!("gym:{}", params.id),
+            name: format!("{PREFIX}{}", params.id),
             observation_space: BoxSpace::uniform(0, 0.0, 0.0),
             action_space: BoxSpace::uniform(0, -1.0, 1.0),
             obs: Vec::new(),
@@ -224,8 +228,7 @@ impl BridgeEnv {
         if !self.running {
             return Err(EnvError::NeedsReset);
         }
-        self.request.clear();
-        self.request.push(b'X');
+        self.begin(b'X');
         for v in state {
             self.request.extend_from_slice(&v.to_le_bytes());
         }
@@ -260,7 +263,11 @@ impl BridgeEnv {
         };
         let low: Vec<f32> = (0..obs_dim).map(bound).collect();
         let high: Vec<f32> = (obs_dim..2 * obs_dim).map(bound).collect();
-        if low.iter().zip(&high).any(|(l, h)| !(l <= h)) {
+        if low
+            .iter()
+            .zip(&high)
+            .any(|(l, h)| l.partial_cmp(h).is_none_or(Ordering::is_gt))
+        {
             return Err(EnvError::Bridge(format!(
                 "{}: the observation bounds are not ordered: {low:?} to {high:?}",
                 self.name
@@ -272,20 +279,22 @@ impl BridgeEnv {
         Ok(())
     }
 
-    /// Sends `self.request` as one frame and reads the reply, which must be `op` and
-    /// `len` bytes long.
+    /// Starts a request frame: room for its length, then the message's byte.
+    fn begin(&mut self, op: u8) {
+        self.request.clear();
+        self.request.extend_from_slice(&[0; 4]);
+        self.request.push(op);
+    }
+
+    /// Sends the request begun by [`Self::begin`] in one write and reads the reply, which must
+    /// be `op` and `len` bytes long.
     fn exchange(&mut self, op: u8, len: usize) -> Result<(), EnvError> {
         if let Some(why) = &self.broken {
             return Err(EnvError::Bridge(why.clone()));
         }
-        let mut frame = Vec::with_capacity(4 + self.request.len());
-        frame.extend_from_slice(&(self.request.len() as u32).to_le_bytes());
-        frame.extend_from_slice(&self.request);
-        if let Err(e) = self
-            .stdin
-            .write_all(&frame)
-            .and_then(|()| self.stdin.flush())
-        {
+        let payload = (self.request.len() - 4) as u32;
+        self.request[..4].copy_from_slice(&payload.to_le_bytes());
+        if let Err(e) = self.stdin.write_all(&self.request) {
             return Err(self.died(&e));
         }
         self.receive()?;
@@ -420,8 +429,7 @@ impl Env for BridgeEnv {
         // The first reset is seeded even without a seed, as native environments are, so that a
         // run is reproducible; later ones continue Gymnasium's own generator.
         let seed = seed.or((!self.seeded).then_some(DEFAULT_SEED));
-        self.request.clear();
-        self.request.push(b'R');
+        self.begin(b'R');
         self.request.push(u8::from(seed.is_some()));
         self.request
             .extend_from_slice(&seed.unwrap_or(0).to_le_bytes());
@@ -437,8 +445,7 @@ impl Env for BridgeEnv {
             return Err(EnvError::NeedsReset);
         }
         check_action(action, self.action_space.dim(), &mut self.clipped)?;
-        self.request.clear();
-        self.request.push(b'S');
+        self.begin(b'S');
         for a in &self.clipped {
             self.request.extend_from_slice(&a.to_le_bytes());
         }

@@ -31,6 +31,6 @@ mod window;
 
 pub use controller::{Controller, RandomController};
 pub use env::{DEFAULT_SEED, Env, EnvError, EnvRng, Model, NativeEnv, Outcome, Step, check_action};
-pub use registry::{BuildFn, EnvSpec, Kind, Params, Registry};
+pub use registry::{BuildFn, EnvSpec, ExternalBuildFn, Kind, Params, Registry};
 pub use space::BoxSpace;
 pub use window::Window;

@@ -97,6 +97,10 @@ impl EnvSpec {
 /// parameter value is refused and why.
 pub type BuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>;
 
+/// How an external kind builds an environment; its errors are returned as they are, since they
+/// need not be about the parameters (a missing interpreter, say).
+pub type ExternalBuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, EnvError>;
+
 type Builder = Box<dyn Fn(&EnvSpec) -> Result<Box<dyn Env>, EnvError> + Send + Sync>;
 type Checker = Box<dyn Fn(&EnvSpec) -> Result<(), EnvError> + Send + Sync>;
 
@@ -174,7 +178,7 @@ impl Kind {
         name: &'static str,
         summary: &'static str,
         check: fn(&P) -> Result<(), String>,
-        build: fn(&EnvSpec, P) -> Result<Box<dyn Env>, EnvError>,
+        build: ExternalBuildFn<P>,
     ) -> Self
     where
         P: Default + Serialize + DeserializeOwned + 'static,
