@@ -6,6 +6,22 @@
 //! `kwargs` parameter (`--param kwargs='{"ctrl_cost_weight": 0.2}'`). Two wrappers of the thesis
 //! (section 6.3.2) are registered as ids of that kind: `HalfCheetahCost-v0` and `POHalfCheetah-v0`.
 //!
+//! ```no_run
+//! use polab_envs::{Registry, Params};
+//!
+//! let registry = Registry::standard();
+//! let mut kwargs = Params::new();
+//! kwargs.insert("ctrl_cost_weight".into(), 0.2.into());
+//! let mut overrides = Params::new();
+//! overrides.insert("kwargs".into(), kwargs.into());
+//! let spec = registry.spec("gym:HalfCheetah-v5")?.with_overrides(&overrides)?;
+//! let mut env = registry.build(&spec)?; // starts Python: needs `pip install "gymnasium[mujoco]"`
+//! env.reset(Some(0))?;
+//! let step = env.step(&[0.0; 6])?;
+//! assert_eq!(step.obs.len(), 17);
+//! # Ok::<(), polab_envs::EnvError>(())
+//! ```
+//!
 //! # The subprocess
 //! polab runs `$POLAB_PYTHON` (else `python3`) with the helper `python/polab_bridge.py`, which is
 //! compiled into polab and passed with `-c`, so an installed binary needs only an interpreter
@@ -18,7 +34,10 @@
 //! The configuration (Gymnasium id, kwargs, time limit, kept observation components, velocity
 //! limit) is the helper's one command-line argument, as JSON. After that, both directions carry
 //! frames: a `u32` little-endian payload length, then the payload, whose first byte names the
-//! message; numbers are little-endian and no text is parsed per step.
+//! message; numbers are little-endian and no text is parsed per step. The helper speaks first:
+//! `H` once the environment is made, or `E` when Python lacks Gymnasium or `gymnasium.make`
+//! fails. Then each request gets one reply. An `E` reply to a request (an exception in the
+//! environment) ends the episode; the helper keeps serving, and `reset` starts a new one.
 //!
 //! | from   | byte | after it                                                          |
 //! |--------|------|-------------------------------------------------------------------|
@@ -118,9 +137,12 @@ impl GymParams {
     }
 }
 
-/// The interpreter the bridge runs: `$POLAB_PYTHON`, else `python3`.
+/// The interpreter the bridge runs: `$POLAB_PYTHON` (an empty value counts as unset), else
+/// `python3`.
 pub fn python() -> OsString {
-    std::env::var_os(PYTHON_VAR).unwrap_or_else(|| "python3".into())
+    std::env::var_os(PYTHON_VAR)
+        .filter(|python| !python.is_empty())
+        .unwrap_or_else(|| "python3".into())
 }
 
 /// A Gymnasium environment in a Python subprocess.
