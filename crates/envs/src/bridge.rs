@@ -67,6 +67,7 @@ use std::ffi::{OsStr, OsString};
 use std::io::{BufReader, ErrorKind, Read, Write};
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::sync::{Arc, Mutex, PoisonError};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -152,6 +153,8 @@ pub struct BridgeEnv {
     stdin: ChildStdin,
     stdout: BufReader<ChildStdout>,
     stderr: Arc<Mutex<VecDeque<u8>>>,
+    /// The thread filling `stderr`; it ends when the helper's stderr closes.
+    stderr_reader: JoinHandle<()>,
     name: String,
     observation_space: BoxSpace,
     action_space: BoxSpace,
@@ -215,12 +218,13 @@ impl BridgeEnv {
             unreachable!("all three streams were requested as pipes");
         };
         let tail = Arc::new(Mutex::new(VecDeque::new()));
-        drain_into(stderr, Arc::clone(&tail));
+        let stderr_reader = drain_into(stderr, Arc::clone(&tail));
         let mut env = Self {
             child,
             stdin,
             stdout: BufReader::new(stdout),
             stderr: tail,
+            stderr_reader,
             name: format!("{PREFIX}{}", params.id),
             observation_space: BoxSpace::uniform(0, 0.0, 0.0),
             action_space: BoxSpace::uniform(0, -1.0, 1.0),
@@ -398,6 +402,10 @@ impl BridgeEnv {
                 Err(e) => break e.to_string(),
             }
         };
+        // Its last words (a traceback, say) may still be in the pipe: let the reader catch up.
+        while !self.stderr_reader.is_finished() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         self.fail(format!(
             "{}: the Python helper is gone ({e}; {status})",
             self.name
@@ -426,7 +434,10 @@ impl BridgeEnv {
 
 /// Reads `stream` to its end on a thread, keeping the last [`STDERR_TAIL`] bytes: an unread pipe
 /// would block a chatty helper once its buffer fills.
-fn drain_into(mut stream: impl Read + Send + 'static, tail: Arc<Mutex<VecDeque<u8>>>) {
+fn drain_into(
+    mut stream: impl Read + Send + 'static,
+    tail: Arc<Mutex<VecDeque<u8>>>,
+) -> JoinHandle<()> {
     std::thread::spawn(move || {
         let mut buf = [0; 1024];
         while let Ok(n @ 1..) = stream.read(&mut buf) {
@@ -435,7 +446,7 @@ fn drain_into(mut stream: impl Read + Send + 'static, tail: Arc<Mutex<VecDeque<u
             let excess = tail.len().saturating_sub(STDERR_TAIL);
             tail.drain(..excess);
         }
-    });
+    })
 }
 
 impl Env for BridgeEnv {

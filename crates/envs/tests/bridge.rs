@@ -266,25 +266,28 @@ fn a_missing_interpreter_is_an_error_naming_the_pip_command() {
     );
 }
 
+/// An executable shell script in a fresh temporary directory; returns the directory and the
+/// script's path.
+fn script(name: &str, body: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("polab-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join(name);
+    std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).expect("write");
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    (dir, path)
+}
+
 #[test]
 fn an_interpreter_without_gymnasium_is_an_error_naming_the_pip_command() {
-    use std::os::unix::fs::PermissionsExt;
     // The same interpreter without its site-packages: it cannot import Gymnasium.
-    let dir = std::env::temp_dir().join(format!("polab-bare-python-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let script = dir.join("python");
     let python = bridge::python();
-    std::fs::write(
-        &script,
-        format!(
-            "#!/bin/sh\nexec '{}' -I -S \"$@\"\n",
-            python.to_string_lossy()
-        ),
-    )
-    .expect("write");
-    std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    let (dir, bare) = script(
+        "bare-python",
+        &format!("exec '{}' -I -S \"$@\"", python.to_string_lossy()),
+    );
     let message = bridge_error(BridgeEnv::spawn_with(
-        script.as_os_str(),
+        bare.as_os_str(),
         &GymParams::new("Pendulum-v1"),
         None,
     ));
@@ -294,6 +297,22 @@ fn an_interpreter_without_gymnasium_is_an_error_naming_the_pip_command() {
             && message.contains("-m pip install \"gymnasium[mujoco]\""),
         "{message}"
     );
+}
+
+#[test]
+fn a_helper_that_dies_at_start_is_reported_with_its_exit_status_and_stderr() {
+    let (dir, dying) = script(
+        "dying-python",
+        "echo 'boom: no interpreter here' >&2\nexit 3",
+    );
+    let message = bridge_error(BridgeEnv::spawn_with(
+        dying.as_os_str(),
+        &GymParams::new("Pendulum-v1"),
+        None,
+    ));
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+    assert!(message.contains("exit status: 3"), "{message}");
+    assert!(message.contains("boom: no interpreter here"), "{message}");
 }
 
 #[test]
