@@ -230,6 +230,53 @@ fn the_cost_is_one_exactly_while_the_x_velocity_exceeds_the_threshold() {
     );
 }
 
+/// A Gymnasium module whose `CostPendulum-v0` reports an `info["cost"]`, as Safety-Gymnasium
+/// environments do: the torque applied, signed, so that it also shows how actions were rescaled.
+const COST_FIXTURE: &str = r#"
+import gymnasium as gym
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+
+class TorqueCost(gym.Wrapper):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["cost"] = float(action[0])
+        return obs, reward, terminated, truncated, info
+
+
+gym.register("CostPendulum-v0", entry_point=lambda: TorqueCost(PendulumEnv()), max_episode_steps=200)
+"#;
+
+#[test]
+fn the_cost_is_info_cost_and_actions_are_rescaled_to_the_bounds_of_gymnasium() {
+    // The fixture module sits on PYTHONPATH for this interpreter only.
+    let python = bridge::python();
+    let (dir, with_fixture) = script(
+        "fixture-python",
+        &format!(
+            "PYTHONPATH=\"$(dirname \"$0\")\" exec '{}' \"$@\"",
+            python.to_string_lossy()
+        ),
+    );
+    std::fs::write(dir.join("polab_cost_fixture.py"), COST_FIXTURE).expect("fixture");
+    let mut env = BridgeEnv::spawn_with(
+        with_fixture.as_os_str(),
+        &GymParams::new("polab_cost_fixture:CostPendulum-v0"),
+        None,
+    )
+    .expect("the bridge starts");
+    env.reset(Some(0)).expect("reset");
+    // Pendulum's torque bounds are [-2, 2]: an action a in [-1, 1] is the torque 2a, and
+    // actions beyond [-1, 1] are clipped first.
+    let costs: Vec<f64> = [0.25, -1.0, 3.0, 0.0]
+        .iter()
+        .map(|a| env.step(&[*a]).expect("step").cost)
+        .collect();
+    drop(env);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+    assert_eq!(costs, [0.5, -2.0, 2.0, 0.0]);
+}
+
 #[test]
 fn a_random_policy_runs_whole_episodes_of_the_partially_observable_half_cheetah() {
     let registry = Registry::standard();
