@@ -7,10 +7,16 @@ beforehand, reset at episode ends, one thread); the difference is the bridge's o
 """
 
 import argparse
+import sys
 import time
 
 import gymnasium as gym
+import mujoco
 import numpy as np
+
+# As in the bridge's helper: MuJoCo's warnings to stderr, not to MUJOCO_LOG.TXT in the working
+# directory.
+mujoco.set_mju_user_warning(lambda text: print(f"MuJoCo warning: {text}", file=sys.stderr))
 
 
 def steps_per_second(env_id, seconds):
