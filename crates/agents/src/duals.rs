@@ -44,6 +44,9 @@ impl Default for ScalarAdam {
     }
 }
 
+/// Lower bound of log alpha (alpha ~ 1e-13).
+const LOG_ALPHA_MIN: f64 = -30.0;
+
 /// The entropy temperature, learned as `log alpha` so that alpha stays positive.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Alpha {
@@ -74,7 +77,8 @@ impl Alpha {
     pub fn update(&mut self, mean_log_prob: f64, lr: f64) {
         if let Some(adam) = &mut self.adam {
             let grad = -(mean_log_prob + self.target_entropy);
-            self.log_alpha += adam.step(grad, lr);
+            // The floor keeps alpha a positive f32 however long the entropy stays above target.
+            self.log_alpha = (self.log_alpha + adam.step(grad, lr)).max(LOG_ALPHA_MIN);
         }
     }
 }

@@ -47,3 +47,29 @@ pub fn polyak<M: Module>(target: M, online: &M, tau: f64) -> M {
         tau,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+
+    fn weights(layer: &Linear) -> Vec<f32> {
+        layer.weight.val().inner().into_data().try_into_vec::<f32>().expect("f32")
+    }
+
+    #[test]
+    fn polyak_moves_each_target_parameter_tau_of_the_way_to_its_online_twin() {
+        let device = Device::flex().autodiff();
+        let online = LinearConfig::new(3, 2).init(&device);
+        let target = online.valid();
+        // Make the online layer differ from the target by a known amount.
+        let online = Linear { weight: online.weight.map(|w| w + 1.0), ..online };
+        let before = weights(&target);
+        let moved = polyak(target, &online, 0.25);
+        for (b, m) in before.iter().zip(weights(&moved)) {
+            assert!((m - (b + 0.25)).abs() < 1e-6, "{b} -> {m}");
+        }
+        let fully = polyak(moved, &online, 1.0);
+        assert_eq!(weights(&fully), weights(&online));
+    }
+}
