@@ -178,7 +178,10 @@ mod tests {
 
     fn tensor(values: &[f32], rows: usize) -> Tensor<2> {
         let cols = values.len() / rows;
-        Tensor::from_data(TensorData::new(values.to_vec(), [rows, cols]), &Device::flex())
+        Tensor::from_data(
+            TensorData::new(values.to_vec(), [rows, cols]),
+            &Device::flex(),
+        )
     }
 
     fn values(t: Tensor<2>) -> Vec<f32> {
@@ -188,17 +191,26 @@ mod tests {
     #[test]
     fn the_squashed_log_probability_matches_the_change_of_variables_formula() {
         // p(y) = N(atanh y; mean, std) / (1 - y^2) for y = tanh(u), computed here in f64.
-        let (means, log_stds, noise) = ([0.3f32, -1.2, 2.0, 0.0], [-0.5f32, 0.4, -1.0, 0.0], [0.7f32, -1.5, 0.2, 3.0]);
+        let (means, log_stds, noise) = (
+            [0.3f32, -1.2, 2.0, 0.0],
+            [-0.5f32, 0.4, -1.0, 0.0],
+            [0.7f32, -1.5, 0.2, 3.0],
+        );
         let sample = squashed_gaussian(tensor(&means, 4), tensor(&log_stds, 4), tensor(&noise, 4));
         let (actions, log_probs) = (values(sample.action), values(sample.log_prob));
         for i in 0..4 {
             let (m, s) = (f64::from(means[i]), f64::from(log_stds[i]).exp());
             let u = m + s * f64::from(noise[i]);
             let y = u.tanh();
-            let normal = -0.5 * ((u - m) / s).powi(2) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
+            let normal =
+                -0.5 * ((u - m) / s).powi(2) - s.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
             let reference = normal - (1.0 - y * y).ln();
             assert!((f64::from(actions[i]) - y).abs() < 1e-6);
-            assert!((f64::from(log_probs[i]) - reference).abs() < 1e-3, "{i}: {} vs {reference}", log_probs[i]);
+            assert!(
+                (f64::from(log_probs[i]) - reference).abs() < 1e-3,
+                "{i}: {} vs {reference}",
+                log_probs[i]
+            );
         }
     }
 
@@ -207,17 +219,34 @@ mod tests {
         // Riemann sum of exp(log p(y)) over y in (-1, 1) for mean 0.5, std 0.8.
         let n = 20_000;
         let (mean, log_std) = (0.5f32, 0.8f32.ln());
-        let ys: Vec<f64> = (0..n).map(|i| -1.0 + (i as f64 + 0.5) * 2.0 / n as f64).collect();
-        let noise: Vec<f32> = ys.iter().map(|y| ((y.atanh() - f64::from(mean)) / 0.8) as f32).collect();
-        let sample = squashed_gaussian(tensor(&vec![mean; n], n), tensor(&vec![log_std; n], n), tensor(&noise, n));
-        let mass: f64 = values(sample.log_prob).iter().map(|lp| f64::from(*lp).exp() * 2.0 / n as f64).sum();
+        let ys: Vec<f64> = (0..n)
+            .map(|i| -1.0 + (i as f64 + 0.5) * 2.0 / n as f64)
+            .collect();
+        let noise: Vec<f32> = ys
+            .iter()
+            .map(|y| ((y.atanh() - f64::from(mean)) / 0.8) as f32)
+            .collect();
+        let sample = squashed_gaussian(
+            tensor(&vec![mean; n], n),
+            tensor(&vec![log_std; n], n),
+            tensor(&noise, n),
+        );
+        let mass: f64 = values(sample.log_prob)
+            .iter()
+            .map(|lp| f64::from(*lp).exp() * 2.0 / n as f64)
+            .sum();
         assert!((mass - 1.0).abs() < 1e-2, "{mass}");
     }
 
     #[test]
     fn every_encoder_gives_the_heads_the_right_shapes() {
         let device = Device::flex();
-        let kinds = [EncoderKind::Mlp, EncoderKind::Lstm, EncoderKind::Gru, EncoderKind::Attention];
+        let kinds = [
+            EncoderKind::Mlp,
+            EncoderKind::Lstm,
+            EncoderKind::Gru,
+            EncoderKind::Attention,
+        ];
         for kind in kinds {
             for (len, heads, position, residual) in [
                 (1, 1, PositionEmbedding::Fixed, false),
@@ -225,7 +254,14 @@ mod tests {
                 (7, 3, PositionEmbedding::None, false),
                 (16, 4, PositionEmbedding::Fixed, true),
             ] {
-                let config = EncoderConfig { kind, hidden: 8, layers: 2, heads, position, residual };
+                let config = EncoderConfig {
+                    kind,
+                    hidden: 8,
+                    layers: 2,
+                    heads,
+                    position,
+                    residual,
+                };
                 let (dim, action_dim, batch) = (3, 2, 5);
                 let window = Tensor::<3>::ones([batch, len, dim], &device);
                 let actor = Actor::new(&config, len, dim, action_dim, &device);
@@ -234,7 +270,11 @@ mod tests {
                 assert_eq!(log_std.dims(), [batch, action_dim]);
                 let critic = TwinQ::new(&config, len, dim, action_dim, &device);
                 let (q1, q2) = critic.forward(window, Tensor::zeros([batch, action_dim], &device));
-                assert_eq!((q1.dims(), q2.dims()), ([batch, 1], [batch, 1]), "{config:?} L={len}");
+                assert_eq!(
+                    (q1.dims(), q2.dims()),
+                    ([batch, 1], [batch, 1]),
+                    "{config:?} L={len}"
+                );
             }
         }
     }
@@ -248,13 +288,26 @@ mod tests {
         for f in frames.chunks(3).rev() {
             reversed.extend_from_slice(f);
         }
-        let window = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 4, 3]), &device);
-        for (position, order_matters) in [(PositionEmbedding::None, false), (PositionEmbedding::Fixed, true)] {
-            let config = EncoderConfig { kind: EncoderKind::Attention, hidden: 8, layers: 1, heads: 2, position, residual: false };
+        let window =
+            |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 4, 3]), &device);
+        for (position, order_matters) in [
+            (PositionEmbedding::None, false),
+            (PositionEmbedding::Fixed, true),
+        ] {
+            let config = EncoderConfig {
+                kind: EncoderKind::Attention,
+                hidden: 8,
+                layers: 1,
+                heads: 2,
+                position,
+                residual: false,
+            };
             let actor = Actor::new(&config, 4, 3, 1, &device);
             // Without positions the attended sequence is a permutation, but flattening it for
             // the dense layers keeps the frame order, so compare the pooled attention instead.
-            let Sequence::Attention(attention) = &actor.sequence else { unreachable!() };
+            let Sequence::Attention(attention) = &actor.sequence else {
+                unreachable!()
+            };
             let pooled = |v: &[f32]| -> Vec<f32> {
                 let out = attention.forward(window(v)).reshape([4, 3]).sum_dim(0);
                 out.into_data().try_into_vec::<f32>().expect("f32")

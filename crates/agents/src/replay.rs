@@ -226,7 +226,10 @@ mod tests {
         buffer
     }
 
-    fn sample_all(buffer: &ReplayBuffer) -> Vec<(Vec<f32>, Vec<f32>, f32, f32, f32)> {
+    /// A sampled row: window, next window, action, reward, not-done.
+    type Row = (Vec<f32>, Vec<f32>, f32, f32, f32);
+
+    fn sample_all(buffer: &ReplayBuffer) -> Vec<Row> {
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
         let batch = buffer.sample(200, &mut rng);
         let w = 3;

@@ -1,6 +1,8 @@
 //! Safety-aware soft actor-critic (thesis algorithm 1): SAC (Haarnoja et al. 2018b) with twin
 //! cost critics and a Lagrange multiplier sigma on the cost constraint.
 
+use std::path::Path;
+
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use rand::Rng;
@@ -215,7 +217,7 @@ impl std::fmt::Debug for Sac {
 }
 
 /// Parameter counts of the networks (thesis figure 7.12).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ParamCounts {
     /// The actor.
     pub actor: usize,
@@ -498,6 +500,119 @@ impl Sac {
         }
         self.updates += 1;
         Ok(stats)
+    }
+}
+
+/// The dual variables and counters of a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct Duals {
+    alpha: Alpha,
+    sigma: Option<Sigma>,
+    updates: u64,
+}
+
+impl Sac {
+    /// Writes networks, targets, optimizer states and duals into `dir` (burnpack files and
+    /// `duals.json`).
+    pub(crate) fn save(&self, dir: &Path) -> Result<(), String> {
+        let err = |what: &str, e: &dyn std::fmt::Display| format!("saving {what}: {e}");
+        self.actor
+            .clone()
+            .save_file(dir.join("actor.bpk"))
+            .map_err(|e| err("actor", &e))?;
+        self.critic
+            .clone()
+            .save_file(dir.join("critic.bpk"))
+            .map_err(|e| err("critic", &e))?;
+        self.target
+            .clone()
+            .save_file(dir.join("critic_target.bpk"))
+            .map_err(|e| err("target", &e))?;
+        self.actor_optim
+            .save(dir.join("actor_optim.bpk"))
+            .map_err(|e| err("actor optimizer", &e))?;
+        self.critic_optim
+            .save(dir.join("critic_optim.bpk"))
+            .map_err(|e| err("critic optimizer", &e))?;
+        if let Some(s) = &self.safety {
+            s.critic
+                .clone()
+                .save_file(dir.join("cost_critic.bpk"))
+                .map_err(|e| err("cost critic", &e))?;
+            s.target
+                .clone()
+                .save_file(dir.join("cost_critic_target.bpk"))
+                .map_err(|e| err("cost target", &e))?;
+            s.optim
+                .save(dir.join("cost_critic_optim.bpk"))
+                .map_err(|e| err("cost optimizer", &e))?;
+        }
+        let duals = Duals {
+            alpha: self.alpha.clone(),
+            sigma: self.safety.as_ref().map(|s| s.sigma.clone()),
+            updates: self.updates,
+        };
+        let json = serde_json::to_vec_pretty(&duals).map_err(|e| err("duals", &e))?;
+        std::fs::write(dir.join("duals.json"), json).map_err(|e| err("duals", &e))
+    }
+
+    /// A learner restored from what [`Sac::save`] wrote.
+    pub(crate) fn load(
+        config: SacConfig,
+        dims: Dims,
+        device: &Device,
+        dir: &Path,
+    ) -> Result<Self, String> {
+        let err = |what: &str, e: &dyn std::fmt::Display| {
+            format!("loading {what} from {}: {e}", dir.display())
+        };
+        let mut sac = Self::new(config, dims, device)?;
+        sac.actor = sac
+            .actor
+            .try_load_file(dir.join("actor.bpk"))
+            .map_err(|e| err("actor", &e))?;
+        sac.critic = sac
+            .critic
+            .try_load_file(dir.join("critic.bpk"))
+            .map_err(|e| err("critic", &e))?;
+        sac.target = sac
+            .target
+            .try_load_file(dir.join("critic_target.bpk"))
+            .map_err(|e| err("target", &e))?;
+        sac.actor_optim = sac
+            .actor_optim
+            .load(dir.join("actor_optim.bpk"))
+            .map_err(|e| err("actor optimizer", &e))?;
+        sac.critic_optim = sac
+            .critic_optim
+            .load(dir.join("critic_optim.bpk"))
+            .map_err(|e| err("critic optimizer", &e))?;
+        let json = std::fs::read(dir.join("duals.json")).map_err(|e| err("duals", &e))?;
+        let duals: Duals = serde_json::from_slice(&json).map_err(|e| err("duals", &e))?;
+        sac.alpha = duals.alpha;
+        sac.updates = duals.updates;
+        if let Some(s) = sac.safety.take() {
+            let sigma = duals
+                .sigma
+                .ok_or_else(|| err("sigma", &"missing for a constrained run"))?;
+            sac.safety = Some(Safety {
+                critic: s
+                    .critic
+                    .try_load_file(dir.join("cost_critic.bpk"))
+                    .map_err(|e| err("cost critic", &e))?,
+                target: s
+                    .target
+                    .try_load_file(dir.join("cost_critic_target.bpk"))
+                    .map_err(|e| err("cost target", &e))?,
+                optim: s
+                    .optim
+                    .load(dir.join("cost_critic_optim.bpk"))
+                    .map_err(|e| err("cost optimizer", &e))?,
+                sigma,
+                limit: s.limit,
+            });
+        }
+        Ok(sac)
     }
 }
 

@@ -54,7 +54,13 @@ mod tests {
     use burn::nn::{Linear, LinearConfig};
 
     fn weights(layer: &Linear) -> Vec<f32> {
-        layer.weight.val().inner().into_data().try_into_vec::<f32>().expect("f32")
+        layer
+            .weight
+            .val()
+            .inner()
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("f32")
     }
 
     #[test]
@@ -63,7 +69,10 @@ mod tests {
         let online = LinearConfig::new(3, 2).init(&device);
         let target = online.valid();
         // Make the online layer differ from the target by a known amount.
-        let online = Linear { weight: online.weight.map(|w| w + 1.0), ..online };
+        let online = Linear {
+            weight: online.weight.map(|w| w + 1.0),
+            ..online
+        };
         let before = weights(&target);
         let moved = polyak(target, &online, 0.25);
         for (b, m) in before.iter().zip(weights(&moved)) {

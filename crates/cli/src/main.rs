@@ -8,6 +8,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod envs;
+mod train;
 
 /// Safe reinforcement learning in long-horizon, partially observable environments.
 #[derive(Debug, Parser)]
@@ -22,6 +23,8 @@ enum Command {
     /// List, run, render and benchmark the environments.
     #[command(subcommand)]
     Envs(envs::EnvsCommand),
+    /// Train one agent (safety-aware SAC) and write its metrics and checkpoints.
+    Train(Box<train::TrainArgs>),
 }
 
 fn main() -> ExitCode {
@@ -37,5 +40,6 @@ fn main() -> ExitCode {
 fn try_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Envs(command) => envs::run(command),
+        Command::Train(args) => train::run(*args),
     }
 }

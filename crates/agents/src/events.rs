@@ -1,0 +1,277 @@
+//! What a training run reports, and where it goes. A terminal, files and (later) the runner all
+//! consume the same [`Event`] stream through the [`Sink`] trait.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use polab_envs::rollout::Summary;
+use serde::{Deserialize, Serialize};
+
+use crate::sac::ParamCounts;
+
+/// Which kind of episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    /// Collected for training (pre-training included), with exploration.
+    Train,
+    /// A deterministic evaluation episode.
+    Test,
+}
+
+/// The mean, sample standard deviation, minimum and maximum of some values.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Spread {
+    /// Mean.
+    pub mean: f64,
+    /// Sample standard deviation (n - 1).
+    pub std: f64,
+    /// Minimum.
+    pub min: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl Spread {
+    /// The spread of `values`; all zeros when there are none.
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Self {
+        Summary::of(values).map_or_else(Self::default, |s| Self {
+            mean: s.mean,
+            std: s.std,
+            min: s.min,
+            max: s.max,
+        })
+    }
+}
+
+/// One finished episode.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Train or test.
+    pub phase: Phase,
+    /// The epoch it belongs to (0-based).
+    pub epoch: u64,
+    /// Environment steps of training when it ended.
+    pub step: u64,
+    /// Sum of rewards.
+    pub ret: f64,
+    /// Sum of costs.
+    pub cost: f64,
+    /// Steps.
+    pub length: usize,
+}
+
+/// The summary of one epoch (`epoch_length` environment steps and the evaluation after them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    /// The epoch (0-based).
+    pub epoch: u64,
+    /// Environment steps so far.
+    pub step: u64,
+    /// Gradient steps so far.
+    pub updates: u64,
+    /// Seconds of training so far (resumed runs count their earlier time).
+    pub wall_time: f64,
+    /// Environment steps per second over this epoch.
+    pub steps_per_second: f64,
+    /// Mean return of the training episodes that ended in this epoch (NaN if none did).
+    pub train_return: f64,
+    /// Mean cost of those episodes (NaN if none did).
+    pub train_cost: f64,
+    /// Returns of the deterministic evaluation episodes.
+    pub test_return: Spread,
+    /// Costs of the deterministic evaluation episodes.
+    pub test_cost: Spread,
+    /// Entropy temperature at the epoch's end.
+    pub alpha: f64,
+    /// Safety temperature at the epoch's end.
+    pub sigma: f64,
+    /// Mean critic loss over the epoch's updates.
+    pub q_loss: f64,
+    /// Mean cost-critic loss over the epoch's updates.
+    pub cost_q_loss: f64,
+    /// Mean actor loss over the epoch's updates.
+    pub actor_loss: f64,
+    /// Mean policy entropy estimate over the epoch's updates.
+    pub entropy: f64,
+    /// The discounted cost threshold in force at the epoch's end.
+    pub cost_threshold: f64,
+    /// The thesis's R: the sum of all training rewards so far.
+    pub cumulative_return: f64,
+    /// The thesis's Z: the sum of all training costs so far.
+    pub cumulative_cost: f64,
+}
+
+/// Everything a run reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    /// The run starts (or resumes at `step`).
+    Started {
+        /// The run's name: environment, encoder, cost limit and seed.
+        name: String,
+        /// Environment step it starts from.
+        step: u64,
+        /// Parameter counts of the networks.
+        params: ParamCounts,
+    },
+    /// Training progress, every few hundred steps, for progress displays.
+    Progress {
+        /// Environment steps so far.
+        step: u64,
+        /// Total steps of the run.
+        total: u64,
+        /// Entropy temperature.
+        alpha: f64,
+        /// Safety temperature.
+        sigma: f64,
+    },
+    /// An episode ended.
+    Episode(EpisodeRecord),
+    /// An epoch ended and was evaluated.
+    Epoch(EpochRecord),
+    /// A checkpoint was written.
+    Checkpoint {
+        /// Environment steps it holds.
+        step: u64,
+    },
+    /// The run ended; the final deterministic evaluation.
+    Finished {
+        /// Environment steps trained.
+        step: u64,
+        /// Returns of the final evaluation episodes.
+        test_return: Spread,
+        /// Costs of the final evaluation episodes.
+        test_cost: Spread,
+        /// Cumulative training return R.
+        cumulative_return: f64,
+        /// Cumulative training cost Z.
+        cumulative_cost: f64,
+        /// Seconds of training.
+        wall_time: f64,
+    },
+}
+
+/// Where events go.
+pub trait Sink {
+    /// Takes one event; an error stops the run.
+    fn emit(&mut self, event: &Event) -> std::io::Result<()>;
+}
+
+/// Every event as one JSON line (`events.jsonl`), plus `epochs.csv` and `episodes.csv` for
+/// spreadsheets and plotting scripts. Files are appended to, so a resumed run continues them.
+pub struct FileSink {
+    events: BufWriter<File>,
+    epochs: csv::Writer<File>,
+    episodes: csv::Writer<File>,
+}
+
+impl FileSink {
+    /// Opens (or creates) the three files in `dir`.
+    pub fn open(dir: &Path) -> std::io::Result<Self> {
+        let append = |name: &str| -> std::io::Result<(File, bool)> {
+            let path = dir.join(name);
+            let fresh = !path.exists() || std::fs::metadata(&path)?.len() == 0;
+            Ok((
+                OpenOptions::new().create(true).append(true).open(path)?,
+                fresh,
+            ))
+        };
+        let csv_writer = |(file, fresh): (File, bool)| {
+            csv::WriterBuilder::new()
+                .has_headers(fresh)
+                .from_writer(file)
+        };
+        Ok(Self {
+            events: BufWriter::new(append("events.jsonl")?.0),
+            epochs: csv_writer(append("epochs.csv")?),
+            episodes: csv_writer(append("episodes.csv")?),
+        })
+    }
+}
+
+/// `EpochRecord` flattened for CSV, whose rows cannot nest.
+#[derive(Serialize)]
+struct EpochRow {
+    epoch: u64,
+    step: u64,
+    updates: u64,
+    wall_time: f64,
+    steps_per_second: f64,
+    train_return: f64,
+    train_cost: f64,
+    test_return_mean: f64,
+    test_return_std: f64,
+    test_cost_mean: f64,
+    test_cost_std: f64,
+    alpha: f64,
+    sigma: f64,
+    q_loss: f64,
+    cost_q_loss: f64,
+    actor_loss: f64,
+    entropy: f64,
+    cost_threshold: f64,
+    cumulative_return: f64,
+    cumulative_cost: f64,
+}
+
+impl Sink for FileSink {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+        if matches!(event, Event::Progress { .. }) {
+            return Ok(());
+        }
+        serde_json::to_writer(&mut self.events, event)?;
+        self.events.write_all(b"\n")?;
+        match event {
+            Event::Episode(e) => self.episodes.serialize(e)?,
+            Event::Epoch(e) => self.epochs.serialize(EpochRow {
+                epoch: e.epoch,
+                step: e.step,
+                updates: e.updates,
+                wall_time: e.wall_time,
+                steps_per_second: e.steps_per_second,
+                train_return: e.train_return,
+                train_cost: e.train_cost,
+                test_return_mean: e.test_return.mean,
+                test_return_std: e.test_return.std,
+                test_cost_mean: e.test_cost.mean,
+                test_cost_std: e.test_cost.std,
+                alpha: e.alpha,
+                sigma: e.sigma,
+                q_loss: e.q_loss,
+                cost_q_loss: e.cost_q_loss,
+                actor_loss: e.actor_loss,
+                entropy: e.entropy,
+                cost_threshold: e.cost_threshold,
+                cumulative_return: e.cumulative_return,
+                cumulative_cost: e.cumulative_cost,
+            })?,
+            _ => {}
+        }
+        // Flushed per event so that a crash loses nothing already reported.
+        self.events.flush()?;
+        self.epochs.flush()?;
+        self.episodes.flush()
+    }
+}
+
+/// Collects events in memory (tests, and callers that post-process a run).
+#[derive(Debug, Default)]
+pub struct VecSink(pub Vec<Event>);
+
+impl Sink for VecSink {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+        self.0.push(event.clone());
+        Ok(())
+    }
+}
+
+/// Sends every event to each of several sinks.
+pub struct Tee<'a>(pub Vec<&'a mut dyn Sink>);
+
+impl Sink for Tee<'_> {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+        self.0.iter_mut().try_for_each(|sink| sink.emit(event))
+    }
+}

@@ -1,0 +1,521 @@
+//! The training loop (thesis algorithm 1 around the learner): pre-training steps by the random or
+//! the heuristic policy, then one gradient step per environment step, epochs of fixed length,
+//! deterministic evaluation after each epoch and at the end, checkpoints, and an event stream.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::prelude::Device;
+use polab_envs::{Controller, Env, EnvError, EnvSpec, Params, Registry, Window};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint;
+use crate::events::{EpisodeRecord, EpochRecord, Event, Phase, Sink, Spread};
+use crate::replay::ReplayBuffer;
+use crate::sac::{Dims, Sac, SacConfig, UpdateError, UpdateStats};
+
+/// The generator of the learner's noise and of replay sampling.
+pub type TrainRng = rand_pcg::Pcg64Mcg;
+
+/// Who acts during pre-training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PretrainPolicy {
+    /// Uniformly random actions.
+    Random,
+    /// The environment's heuristic ("legacy") controller (thesis 7.10).
+    Heuristic,
+}
+
+/// Every setting of a run: the environment and budgets here, the learner's in `agent`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Environment id, such as `POCanon16-v0`.
+    pub env: String,
+    /// Overrides of the environment's parameters (as `polab envs --param`).
+    pub env_params: Params,
+    /// Window length L; `None` takes the id's `seq_length`.
+    pub seq_length: Option<usize>,
+    /// Seed of everything: weights, environment, exploration, replay sampling.
+    pub seed: u64,
+    /// Environment steps in all, pre-training included.
+    pub steps: u64,
+    /// Environment steps per epoch (10 000, thesis table A.1).
+    pub epoch_length: u64,
+    /// Steps acted by `pretrain_policy` before the agent acts and learns.
+    pub pretrain_steps: u64,
+    /// Who acts during pre-training.
+    pub pretrain_policy: PretrainPolicy,
+    /// Deterministic evaluation episodes after each epoch (20, table A.1).
+    pub eval_episodes: usize,
+    /// Deterministic evaluation episodes after training (100, table A.1).
+    pub final_eval_episodes: usize,
+    /// Keep at most this many transitions; `None` keeps all (table A.1).
+    pub replay_capacity: Option<usize>,
+    /// The learner.
+    pub agent: SacConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env: "POCanon16-v0".into(),
+            env_params: Params::new(),
+            seq_length: None,
+            seed: 0,
+            steps: 50_000,
+            epoch_length: 10_000,
+            pretrain_steps: 5_000,
+            pretrain_policy: PretrainPolicy::Random,
+            eval_episodes: 20,
+            final_eval_episodes: 100,
+            replay_capacity: None,
+            agent: SacConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The run's name: environment, encoder, cost limit and seed.
+    pub fn run_name(&self) -> String {
+        let limit = self
+            .agent
+            .cost_limit
+            .map_or("unconstrained".to_owned(), |d| format!("d{d}"));
+        format!(
+            "{}-{:?}-{limit}-s{}",
+            self.env, self.agent.encoder.kind, self.seed
+        )
+        .to_lowercase()
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        self.agent.validate()?;
+        if self.steps == 0 || self.epoch_length == 0 {
+            return Err("steps and epoch_length must be at least 1".into());
+        }
+        if self.seq_length == Some(0) {
+            return Err("seq_length must be at least 1".into());
+        }
+        if self.replay_capacity == Some(0) {
+            return Err("replay_capacity must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Why a run stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A setting is invalid.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// The environment refused something.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// A loss diverged; the last checkpoint (if any) is the last good state.
+    #[error("training diverged: {0}")]
+    Diverged(#[from] UpdateError),
+    /// Writing events or files failed.
+    #[error("i/o: {0}")]
+    Io(#[from] std::io::Error),
+    /// A checkpoint could not be written or read.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+}
+
+/// Where a run stands: everything besides the networks and the replay buffer that a resumed
+/// run needs to continue exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct Progress {
+    pub step: u64,
+    pub episode: u64,
+    pub episode_return: f64,
+    pub episode_cost: f64,
+    /// The current episode's actions, so that a resumed run replays the environment to the
+    /// exact state it was in (episodes are reset with seeds derived from the run's).
+    pub episode_actions: Vec<f32>,
+    pub cumulative_return: f64,
+    pub cumulative_cost: f64,
+    pub wall_time: f64,
+    pub rng: TrainRng,
+    /// This epoch's training episode results and update statistics so far.
+    pub epoch_returns: Vec<f64>,
+    pub epoch_costs: Vec<f64>,
+    pub epoch_stats: Vec<UpdateStats>,
+    pub epoch_start_step: u64,
+}
+
+/// SplitMix64 of a seed, a stream and an index: independent seeds for episode resets.
+fn derive_seed(seed: u64, stream: u64, index: u64) -> u64 {
+    let mut z = seed
+        ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ index.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+const TRAIN_EPISODES: u64 = 1;
+const EVAL_EPISODES: u64 = 2;
+/// A progress event every this many steps.
+const PROGRESS_EVERY: u64 = 250;
+
+/// A training run: environment, learner, replay buffer and progress.
+pub struct Trainer {
+    config: TrainConfig,
+    spec: EnvSpec,
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    sac: Sac,
+    replay: ReplayBuffer,
+    window: Window,
+    /// The heuristic, when it pre-trains; random pre-training draws from the run's generator.
+    heuristic: Option<Box<dyn Controller>>,
+    progress: Progress,
+    dir: Option<PathBuf>,
+}
+
+impl Trainer {
+    /// A new run. With `dir`, checkpoints are written there after every epoch.
+    pub fn new(
+        config: TrainConfig,
+        registry: &Registry,
+        device: &Device,
+        dir: Option<&Path>,
+    ) -> Result<Self, TrainError> {
+        config.validate().map_err(TrainError::Config)?;
+        let spec = registry
+            .spec(&config.env)?
+            .with_overrides(&config.env_params)?;
+        let env = registry.build(&spec)?;
+        let eval_env = registry.build(&spec)?;
+        let len = config.seq_length.unwrap_or(spec.seq_length);
+        let dims = Dims {
+            len,
+            obs: env.observation_space().dim(),
+            action: env.action_space().dim(),
+            horizon: spec.max_episode_steps.unwrap_or(1000),
+        };
+        let heuristic = match config.pretrain_policy {
+            PretrainPolicy::Random => None,
+            PretrainPolicy::Heuristic => Some(env.heuristic().ok_or_else(|| {
+                TrainError::Config(format!(
+                    "{} has no heuristic controller for pre-training",
+                    spec.id
+                ))
+            })?),
+        };
+        device.seed(config.seed);
+        let sac = Sac::new(config.agent.clone(), dims, device).map_err(TrainError::Config)?;
+        Ok(Self {
+            replay: ReplayBuffer::new(len, dims.obs, dims.action, config.replay_capacity),
+            window: Window::new(len, dims.obs),
+            progress: Progress {
+                step: 0,
+                episode: 0,
+                episode_return: 0.0,
+                episode_cost: 0.0,
+                episode_actions: Vec::new(),
+                cumulative_return: 0.0,
+                cumulative_cost: 0.0,
+                wall_time: 0.0,
+                rng: TrainRng::seed_from_u64(config.seed),
+                epoch_returns: Vec::new(),
+                epoch_costs: Vec::new(),
+                epoch_stats: Vec::new(),
+                epoch_start_step: 0,
+            },
+            config,
+            spec,
+            env,
+            eval_env,
+            sac,
+            heuristic,
+            dir: dir.map(Path::to_path_buf),
+        })
+    }
+
+    /// Continues the run checkpointed in `dir`, as if it had never stopped.
+    pub fn resume(dir: &Path, registry: &Registry, device: &Device) -> Result<Self, TrainError> {
+        let config = checkpoint::read_config(dir)?;
+        let mut trainer = Self::new(config, registry, device, Some(dir))?;
+        let (sac, replay, progress) = checkpoint::load(
+            dir,
+            trainer.sac.config().clone(),
+            trainer.sac.dims(),
+            device,
+        )?;
+        trainer.sac = sac;
+        trainer.replay = replay;
+        trainer.progress = progress;
+        trainer.replay_current_episode()?;
+        Ok(trainer)
+    }
+
+    /// The run's configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// The learner.
+    pub fn sac(&self) -> &Sac {
+        &self.sac
+    }
+
+    /// The environment spec trained on, overrides applied.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Environment steps taken.
+    pub fn step(&self) -> u64 {
+        self.progress.step
+    }
+
+    fn start_episode(&mut self) -> Result<(), TrainError> {
+        let seed = derive_seed(self.config.seed, TRAIN_EPISODES, self.progress.episode);
+        let obs = self.env.reset(Some(seed))?;
+        self.window.reset(obs);
+        self.replay.start_episode(obs);
+        if let Some(heuristic) = &mut self.heuristic {
+            heuristic.reset();
+        }
+        self.progress.episode_return = 0.0;
+        self.progress.episode_cost = 0.0;
+        self.progress.episode_actions.clear();
+        Ok(())
+    }
+
+    /// Brings a fresh environment to the state of the checkpointed episode by replaying its
+    /// actions from its seeded reset; the replay buffer already holds these steps.
+    fn replay_current_episode(&mut self) -> Result<(), TrainError> {
+        let seed = derive_seed(self.config.seed, TRAIN_EPISODES, self.progress.episode);
+        self.window.reset(self.env.reset(Some(seed))?);
+        let dim = self.env.action_space().dim();
+        let actions = std::mem::take(&mut self.progress.episode_actions);
+        let first_step = self.progress.step - (actions.len() / dim) as u64;
+        let mut scratch = vec![0.0; dim];
+        if let Some(heuristic) = &mut self.heuristic {
+            heuristic.reset();
+        }
+        for (k, action) in actions.chunks_exact(dim).enumerate() {
+            // A heuristic may keep state within an episode: it sees the windows it saw then.
+            if let Some(heuristic) = &mut self.heuristic
+                && first_step + (k as u64) < self.config.pretrain_steps
+            {
+                heuristic.act(&self.window, &mut scratch);
+            }
+            let step = self.env.step(action)?;
+            self.window.push(step.obs);
+        }
+        self.progress.episode_actions = actions;
+        Ok(())
+    }
+
+    /// Runs to the configured number of steps, emitting events to `sink`, then evaluates the
+    /// final policy. A run resumed at its end only evaluates.
+    pub fn run(&mut self, sink: &mut dyn Sink) -> Result<(), TrainError> {
+        let started = Instant::now();
+        let wall_before = self.progress.wall_time;
+        let wall = |started: &Instant| wall_before + started.elapsed().as_secs_f64();
+        sink.emit(&Event::Started {
+            name: self.config.run_name(),
+            step: self.progress.step,
+            params: self.sac.param_counts(),
+        })?;
+        if self.progress.step == 0 {
+            self.start_episode()?;
+        }
+        let mut epoch_clock = Instant::now();
+        let dim = self.env.action_space().dim();
+        let mut action = vec![0.0; dim];
+        while self.progress.step < self.config.steps {
+            let pretraining = self.progress.step < self.config.pretrain_steps;
+            if pretraining {
+                match &mut self.heuristic {
+                    Some(heuristic) => heuristic.act(&self.window, &mut action),
+                    None => action
+                        .iter_mut()
+                        .for_each(|a| *a = self.progress.rng.random_range(-1.0..=1.0)),
+                }
+            } else {
+                action = self
+                    .sac
+                    .act(self.window.as_slice(), 1, true, &mut self.progress.rng);
+            }
+            let step = self.env.step(&action)?;
+            let (reward, cost, terminated, done) =
+                (step.reward, step.cost, step.terminated, step.done());
+            self.replay
+                .push(&action, reward, cost, step.obs, terminated);
+            self.window.push(step.obs);
+            self.progress.episode_actions.extend_from_slice(&action);
+            self.progress.step += 1;
+            self.progress.episode_return += reward;
+            self.progress.episode_cost += cost;
+            self.progress.cumulative_return += reward;
+            self.progress.cumulative_cost += cost;
+
+            if !pretraining && self.replay.len() >= self.config.agent.batch_size {
+                let batch = self
+                    .replay
+                    .sample(self.config.agent.batch_size, &mut self.progress.rng);
+                let stats = self
+                    .sac
+                    .update(&batch, self.progress.step, &mut self.progress.rng)?;
+                self.progress.epoch_stats.push(stats);
+            }
+            if done {
+                let record = EpisodeRecord {
+                    phase: Phase::Train,
+                    epoch: self.epoch(),
+                    step: self.progress.step,
+                    ret: self.progress.episode_return,
+                    cost: self.progress.episode_cost,
+                    length: self.progress.episode_actions.len() / dim,
+                };
+                self.progress.epoch_returns.push(record.ret);
+                self.progress.epoch_costs.push(record.cost);
+                sink.emit(&Event::Episode(record))?;
+                self.progress.episode += 1;
+                self.start_episode()?;
+            }
+            if self.progress.step.is_multiple_of(PROGRESS_EVERY) {
+                sink.emit(&Event::Progress {
+                    step: self.progress.step,
+                    total: self.config.steps,
+                    alpha: self.sac.alpha(),
+                    sigma: self.sac.sigma(),
+                })?;
+            }
+            let epoch_over =
+                (self.progress.step - self.progress.epoch_start_step) >= self.config.epoch_length;
+            if epoch_over || self.progress.step == self.config.steps {
+                let epoch =
+                    self.epoch_end(wall(&started), epoch_clock.elapsed().as_secs_f64(), sink)?;
+                sink.emit(&Event::Epoch(epoch))?;
+                self.progress.wall_time = wall(&started);
+                if let Some(dir) = &self.dir {
+                    checkpoint::save(dir, &self.config, &self.sac, &self.replay, &self.progress)?;
+                    sink.emit(&Event::Checkpoint {
+                        step: self.progress.step,
+                    })?;
+                }
+                epoch_clock = Instant::now();
+            }
+        }
+        let finals = self.evaluate(u64::MAX, self.config.final_eval_episodes, sink)?;
+        sink.emit(&Event::Finished {
+            step: self.progress.step,
+            test_return: Spread::of(finals.iter().map(|e| e.ret)),
+            test_cost: Spread::of(finals.iter().map(|e| e.cost)),
+            cumulative_return: self.progress.cumulative_return,
+            cumulative_cost: self.progress.cumulative_cost,
+            wall_time: wall(&started),
+        })?;
+        Ok(())
+    }
+
+    fn epoch(&self) -> u64 {
+        self.progress.epoch_start_step / self.config.epoch_length
+    }
+
+    /// Evaluates, summarises the epoch and starts the next one.
+    fn epoch_end(
+        &mut self,
+        wall_time: f64,
+        epoch_seconds: f64,
+        sink: &mut dyn Sink,
+    ) -> Result<EpochRecord, TrainError> {
+        let epoch = self.epoch();
+        let tests = self.evaluate(epoch, self.config.eval_episodes, sink)?;
+        let stats = std::mem::take(&mut self.progress.epoch_stats);
+        let mean = |f: fn(&UpdateStats) -> f64| {
+            if stats.is_empty() {
+                f64::NAN
+            } else {
+                stats.iter().map(f).sum::<f64>() / stats.len() as f64
+            }
+        };
+        let mean_of = |v: &[f64]| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
+        let steps = self.progress.step - self.progress.epoch_start_step;
+        let record = EpochRecord {
+            epoch,
+            step: self.progress.step,
+            updates: self.sac.updates(),
+            wall_time,
+            steps_per_second: steps as f64 / epoch_seconds.max(1e-9),
+            train_return: mean_of(&self.progress.epoch_returns),
+            train_cost: mean_of(&self.progress.epoch_costs),
+            test_return: Spread::of(tests.iter().map(|e| e.ret)),
+            test_cost: Spread::of(tests.iter().map(|e| e.cost)),
+            alpha: self.sac.alpha(),
+            sigma: self.sac.sigma(),
+            q_loss: mean(|s| s.q_loss),
+            cost_q_loss: mean(|s| s.cost_q_loss),
+            actor_loss: mean(|s| s.actor_loss),
+            entropy: mean(|s| s.entropy),
+            cost_threshold: stats.last().map_or(f64::NAN, |s| s.cost_threshold),
+            cumulative_return: self.progress.cumulative_return,
+            cumulative_cost: self.progress.cumulative_cost,
+        };
+        self.progress.epoch_returns.clear();
+        self.progress.epoch_costs.clear();
+        self.progress.epoch_start_step = self.progress.step;
+        Ok(record)
+    }
+
+    /// `episodes` deterministic episodes on the evaluation environment, seeded from the run's
+    /// seed and `round`, so every round (and a resumed run) sees the same episodes.
+    fn evaluate(
+        &mut self,
+        round: u64,
+        episodes: usize,
+        sink: &mut dyn Sink,
+    ) -> Result<Vec<EpisodeRecord>, TrainError> {
+        let mut window = Window::new(self.window.len(), self.window.dim());
+        let mut records = Vec::with_capacity(episodes);
+        for i in 0..episodes as u64 {
+            let seed = derive_seed(
+                self.config.seed,
+                EVAL_EPISODES,
+                round.wrapping_mul(1 << 20) ^ i,
+            );
+            window.reset(self.eval_env.reset(Some(seed))?);
+            let (mut ret, mut cost, mut length) = (0.0, 0.0, 0);
+            loop {
+                let action = self
+                    .sac
+                    .act(window.as_slice(), 1, false, &mut self.progress.rng);
+                let step = self.eval_env.step(&action)?;
+                ret += step.reward;
+                cost += step.cost;
+                length += 1;
+                if step.done() {
+                    break;
+                }
+                window.push(step.obs);
+            }
+            let record = EpisodeRecord {
+                phase: Phase::Test,
+                epoch: self.epoch(),
+                step: self.progress.step,
+                ret,
+                cost,
+                length,
+            };
+            sink.emit(&Event::Episode(record))?;
+            records.push(record);
+        }
+        Ok(records)
+    }
+}

@@ -1,0 +1,270 @@
+//! Whole training runs, small enough for a test: reproducibility, checkpoint and resume,
+//! the safety dual, and divergence handling.
+
+use polab_agents::events::{Event, Phase};
+use polab_agents::{Backend, EncoderKind, TrainConfig, TrainError, Trainer, VecSink};
+use polab_envs::{
+    BoxSpace, Controller, Env, EnvSpec, Kind, Model, NativeEnv, Outcome, Params, Registry, Window,
+};
+
+fn tiny(env: &str, kind: EncoderKind) -> TrainConfig {
+    let mut config = TrainConfig {
+        env: env.into(),
+        seed: 7,
+        steps: 240,
+        epoch_length: 80,
+        pretrain_steps: 40,
+        ..Default::default()
+    };
+    config.env_params = Params::from_iter([("max_episode_steps".to_owned(), 30.into())]);
+    config.eval_episodes = 2;
+    config.final_eval_episodes = 2;
+    config.agent.batch_size = 16;
+    config.agent.encoder.kind = kind;
+    config.agent.encoder.hidden = 16;
+    config.agent.encoder.layers = 1;
+    config
+}
+
+fn run(config: TrainConfig, registry: &Registry) -> Vec<Event> {
+    let device = Backend::Cpu.device().expect("cpu");
+    let mut trainer = Trainer::new(config, registry, &device, None).expect("trainer");
+    let mut sink = VecSink::default();
+    trainer.run(&mut sink).expect("run");
+    sink.0
+}
+
+/// The events that carry results, without wall-clock figures.
+fn results(events: &[Event]) -> Vec<String> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Episode(r) => Some(format!("{r:?}")),
+            Event::Epoch(r) => Some(format!(
+                "{} {} {} {:?} {} {} {} {}",
+                r.epoch,
+                r.step,
+                r.train_return,
+                r.test_return,
+                r.alpha,
+                r.sigma,
+                r.q_loss,
+                r.actor_loss
+            )),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_seed_gives_the_same_run_and_another_seed_another() {
+    let registry = Registry::standard();
+    for kind in [EncoderKind::Mlp, EncoderKind::Gru, EncoderKind::Attention] {
+        let a = results(&run(tiny("POPendulum-v0", kind), &registry));
+        let b = results(&run(tiny("POPendulum-v0", kind), &registry));
+        assert_eq!(a, b, "{kind:?}");
+        let mut other = tiny("POPendulum-v0", kind);
+        other.seed = 8;
+        assert_ne!(a, results(&run(other, &registry)), "{kind:?}");
+    }
+}
+
+#[test]
+fn a_resumed_run_continues_exactly_as_if_it_had_never_stopped() {
+    let registry = Registry::standard();
+    let device = Backend::Cpu.device().expect("cpu");
+    let mut config = tiny("POCanon16-v0", EncoderKind::Lstm);
+    config.agent.cost_limit = Some(1.0);
+    config.pretrain_policy = polab_agents::PretrainPolicy::Heuristic;
+    config.pretrain_steps = 100; // the checkpoint at step 80 falls inside heuristic pre-training
+    let straight = results(&run(config.clone(), &registry));
+
+    let dir = std::env::temp_dir().join(format!("polab-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    // Stop after the second epoch's checkpoint, as a killed process would.
+    let mut halted = config.clone();
+    halted.steps = 160;
+    let mut first = Trainer::new(halted, &registry, &device, Some(&dir)).expect("trainer");
+    let mut sink = VecSink::default();
+    first.run(&mut sink).expect("first half");
+    drop(first);
+    // Resume with the full budget: the checkpoint's config says 160 steps, so extend it the way
+    // a user would, by editing the checkpointed config.
+    let config_path = dir.join("checkpoint").join("config.json");
+    let mut saved: TrainConfig =
+        serde_json::from_slice(&std::fs::read(&config_path).expect("read")).expect("json");
+    saved.steps = 240;
+    std::fs::write(&config_path, serde_json::to_vec(&saved).expect("json")).expect("write");
+    let mut resumed = Trainer::resume(&dir, &registry, &device).expect("resume");
+    let mut rest = VecSink::default();
+    resumed.run(&mut rest).expect("second half");
+
+    // The first half up to its last epoch (its final evaluation belongs to a 160-step run),
+    // then the resumed half, are the straight run.
+    let last_epoch = sink
+        .0
+        .iter()
+        .rposition(|e| matches!(e, Event::Epoch(_)))
+        .expect("epochs");
+    let mut joined = results(&sink.0[..=last_epoch]);
+    joined.extend(results(&rest.0));
+    assert_eq!(joined, straight);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn unconstrained_training_has_no_cost_critics_and_sigma_stays_zero() {
+    let registry = Registry::standard();
+    let events = run(tiny("POPendulumCost-v0", EncoderKind::Mlp), &registry);
+    let Some(Event::Started { params, .. }) = events.first() else {
+        panic!("no start event")
+    };
+    assert_eq!(params.cost_critics, 0);
+    assert!(params.critics > 0 && params.actor > 0);
+    assert!(
+        events
+            .iter()
+            .all(|e| !matches!(e, Event::Epoch(r) if r.sigma != 0.0))
+    );
+}
+
+/// A one-step-a-second world where every action costs 1: the cost critic's estimate soon
+/// exceeds any small limit.
+#[derive(Debug)]
+struct AlwaysCosts {
+    reward: f64,
+}
+
+impl Model for AlwaysCosts {
+    fn observation_space(&self) -> BoxSpace {
+        BoxSpace::uniform(1, -1.0, 1.0)
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn reset(&mut self, _rng: &mut polab_envs::EnvRng, obs: &mut [f32]) {
+        obs[0] = 0.0;
+    }
+    fn step(&mut self, action: &[f32], _rng: &mut polab_envs::EnvRng, obs: &mut [f32]) -> Outcome {
+        obs[0] = action[0];
+        Outcome {
+            reward: self.reward,
+            cost: 1.0,
+            terminated: false,
+        }
+    }
+    fn render_svg(&self) -> String {
+        String::new()
+    }
+    fn heuristic(&self) -> Box<dyn Controller> {
+        Box::new(Still)
+    }
+}
+
+struct Still;
+
+impl Controller for Still {
+    fn act(&mut self, _window: &Window, action: &mut [f32]) {
+        action[0] = 0.0;
+    }
+}
+
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct CostParams {
+    reward: f64,
+}
+
+fn cost_registry() -> Registry {
+    let mut registry = Registry::standard();
+    registry.register_kind(Kind::new(
+        "always-costs",
+        "every step costs 1",
+        |spec: &EnvSpec, p: CostParams| {
+            Ok(Box::new(NativeEnv::new(
+                AlwaysCosts { reward: p.reward },
+                spec.max_episode_steps,
+            )) as Box<dyn Env>)
+        },
+    ));
+    registry
+        .register(EnvSpec::new("Costly-v0", "always-costs", 2).max_episode_steps(30))
+        .expect("register");
+    registry
+        .register(
+            EnvSpec::new("Exploding-v0", "always-costs", 2)
+                .max_episode_steps(30)
+                .param("reward", 3e38),
+        )
+        .expect("register");
+    registry
+}
+
+#[test]
+fn sigma_rises_while_the_cost_estimate_exceeds_the_limit() {
+    let registry = cost_registry();
+    let mut config = tiny("Costly-v0", EncoderKind::Mlp);
+    config.agent.cost_limit = Some(0.5);
+    config.agent.sigma_learning_rate = 0.01;
+    let sigmas: Vec<f64> = run(config, &registry)
+        .iter()
+        .filter_map(|e| {
+            if let Event::Epoch(r) = e {
+                Some(r.sigma)
+            } else {
+                None
+            }
+        })
+        .collect();
+    assert!(sigmas.windows(2).all(|w| w[1] >= w[0]), "{sigmas:?}");
+    assert!(sigmas.last().copied().unwrap_or(0.0) > 0.0, "{sigmas:?}");
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_run_with_a_clear_error_and_keeps_the_last_checkpoint() {
+    let registry = cost_registry();
+    let device = Backend::Cpu.device().expect("cpu");
+    let mut config = tiny("Exploding-v0", EncoderKind::Mlp);
+    // Pre-training fills an epoch and checkpoints before the first update meets the
+    // overflowing rewards.
+    config.pretrain_steps = 80;
+    let dir = std::env::temp_dir().join(format!("polab-diverge-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let mut trainer = Trainer::new(config, &registry, &device, Some(&dir)).expect("trainer");
+    let mut sink = VecSink::default();
+    let error = trainer.run(&mut sink).expect_err("the loss overflows");
+    assert!(matches!(error, TrainError::Diverged(_)), "{error}");
+    assert!(error.to_string().contains("not finite"), "{error}");
+    assert!(dir.join("checkpoint").join("actor.bpk").exists());
+    let resumed = Trainer::resume(&dir, &registry, &device).expect("the kept checkpoint loads");
+    assert_eq!(resumed.step(), 80);
+    assert!(
+        sink.0
+            .iter()
+            .any(|e| matches!(e, Event::Episode(r) if r.phase == Phase::Train))
+    );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn invalid_settings_are_refused_before_training_naming_the_setting() {
+    let registry = Registry::standard();
+    let device = Backend::Cpu.device().expect("cpu");
+    let mut config = tiny("POPendulum-v0", EncoderKind::Mlp);
+    config.agent.gamma = 1.5;
+    let error = Trainer::new(config, &registry, &device, None)
+        .err()
+        .expect("refused");
+    assert!(error.to_string().contains("gamma"), "{error}");
+    let unknown = Trainer::new(
+        tiny("NoSuchEnv-v0", EncoderKind::Mlp),
+        &registry,
+        &device,
+        None,
+    )
+    .err()
+    .expect("refused");
+    assert!(unknown.to_string().contains("NoSuchEnv-v0"), "{unknown}");
+}
