@@ -23,7 +23,7 @@ pub struct TrainArgs {
     #[arg(long, value_parser = parse_encoder)]
     encoder: Option<EncoderKind>,
     /// Episodic cost limit d (constrained training); `none` trains unconstrained.
-    #[arg(long, value_parser = parse_limit)]
+    #[arg(long, value_parser = parse_limit, allow_hyphen_values = true)]
     cost_limit: Option<CostLimit>,
     /// Environment steps in all, pre-training included.
     #[arg(long)]

@@ -1,0 +1,96 @@
+//! `polab train`, run as a user runs it: files written, resume, and clear errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn polab(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_polab")).args(args).output().expect("polab runs")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("polab-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn write_config(dir: &Path, steps: u64) -> PathBuf {
+    std::fs::create_dir_all(dir).expect("dir");
+    let path = dir.join("tiny.toml");
+    let text = format!(
+        "env = \"POPendulum-v0\"\nsteps = {steps}\nepoch_length = 60\npretrain_steps = 30\neval_episodes = 1\n\
+         final_eval_episodes = 2\n[env_params]\nmax_episode_steps = 20\n[agent]\nbatch_size = 8\n\
+         [agent.encoder]\nkind = \"gru\"\nhidden = 8\nlayers = 1\n"
+    );
+    std::fs::write(&path, text).expect("config");
+    path
+}
+
+fn epoch_rows(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("epochs.csv")).expect("epochs.csv");
+    text.lines().map(str::to_owned).collect()
+}
+
+#[test]
+fn train_writes_metrics_and_a_checkpoint_and_resume_continues_the_files() {
+    let dir = scratch("train");
+    let config = write_config(&dir, 120);
+    let out = dir.join("run");
+    let run = polab(&["train", "--config", config.to_str().expect("utf-8"), "--seed", "3", "--out", out.to_str().expect("utf-8")]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let err = stderr(&run);
+    assert!(err.contains("parameters: actor"), "parameter counts are printed: {err}");
+    assert!(err.contains("final test return"), "{err}");
+    let rows = epoch_rows(&out);
+    assert_eq!(rows.len(), 3, "a header and two epochs: {rows:?}");
+    assert!(rows[0].starts_with("epoch,step,updates"));
+    assert!(out.join("checkpoint").join("actor.bpk").exists());
+    let events = std::fs::read_to_string(out.join("events.jsonl")).expect("events");
+    assert!(events.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()));
+    assert!(events.contains("\"event\":\"finished\""));
+
+    // A second run into the same directory is refused rather than mixed with the first.
+    let again = polab(&["train", "--config", config.to_str().expect("utf-8"), "--out", out.to_str().expect("utf-8")]);
+    assert_eq!(again.status.code(), Some(1));
+    assert!(stderr(&again).contains("--resume"), "{}", stderr(&again));
+
+    // Resuming a finished run only re-evaluates; the metric files are appended to, not replaced.
+    let resumed = polab(&["train", "--resume", out.to_str().expect("utf-8")]);
+    assert!(resumed.status.success(), "{}", stderr(&resumed));
+    assert_eq!(epoch_rows(&out).len(), 3);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn bad_settings_are_clear_errors() {
+    let dir = scratch("bad");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "env = \"POPendulum-v0\"\nstepz = 10\n").expect("write");
+    let out = polab(&["train", "--config", typo.to_str().expect("utf-8"), "--out", dir.join("r").to_str().expect("utf-8")]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("unknown field `stepz`"), "{}", stderr(&out));
+
+    let out = polab(&["train", "--env", "POPendulum-v0", "--cost-limit", "-3", "--out", dir.join("r").to_str().expect("utf-8")]);
+    assert!(stderr(&out).contains("cost_limit"), "{}", stderr(&out));
+    let out = polab(&["train", "--encoder", "transformer"]);
+    assert_eq!(out.status.code(), Some(2));
+    let out = polab(&["train", "--resume", dir.join("nothing-here").to_str().expect("utf-8")]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("resuming"), "{}", stderr(&out));
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn print_config_shows_every_setting_with_the_overrides_applied() {
+    let out = polab(&["train", "--env", "POCanon16-v0", "--encoder", "attention", "--cost-limit", "20", "--print-config"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let value: toml::Table = toml::from_str(&text).expect("valid TOML");
+    assert_eq!(value["env"].as_str(), Some("POCanon16-v0"));
+    assert_eq!(value["agent"]["cost_limit"].as_float(), Some(20.0));
+    assert_eq!(value["agent"]["encoder"]["kind"].as_str(), Some("attention"));
+}
