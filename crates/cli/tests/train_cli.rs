@@ -4,7 +4,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn polab(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_polab")).args(args).output().expect("polab runs")
+    Command::new(env!("CARGO_BIN_EXE_polab"))
+        .args(args)
+        .output()
+        .expect("polab runs")
 }
 
 fn stderr(output: &Output) -> String {
@@ -39,21 +42,42 @@ fn train_writes_metrics_and_a_checkpoint_and_resume_continues_the_files() {
     let dir = scratch("train");
     let config = write_config(&dir, 120);
     let out = dir.join("run");
-    let run = polab(&["train", "--config", config.to_str().expect("utf-8"), "--seed", "3", "--out", out.to_str().expect("utf-8")]);
+    let run = polab(&[
+        "train",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
     assert!(run.status.success(), "{}", stderr(&run));
     let err = stderr(&run);
-    assert!(err.contains("parameters: actor"), "parameter counts are printed: {err}");
+    assert!(
+        err.contains("parameters: actor"),
+        "parameter counts are printed: {err}"
+    );
     assert!(err.contains("final test return"), "{err}");
     let rows = epoch_rows(&out);
     assert_eq!(rows.len(), 3, "a header and two epochs: {rows:?}");
     assert!(rows[0].starts_with("epoch,step,updates"));
     assert!(out.join("checkpoint").join("actor.bpk").exists());
     let events = std::fs::read_to_string(out.join("events.jsonl")).expect("events");
-    assert!(events.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()));
+    assert!(
+        events
+            .lines()
+            .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
+    );
     assert!(events.contains("\"event\":\"finished\""));
 
     // A second run into the same directory is refused rather than mixed with the first.
-    let again = polab(&["train", "--config", config.to_str().expect("utf-8"), "--out", out.to_str().expect("utf-8")]);
+    let again = polab(&[
+        "train",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
     assert_eq!(again.status.code(), Some(1));
     assert!(stderr(&again).contains("--resume"), "{}", stderr(&again));
 
@@ -70,15 +94,37 @@ fn bad_settings_are_clear_errors() {
     std::fs::create_dir_all(&dir).expect("dir");
     let typo = dir.join("typo.toml");
     std::fs::write(&typo, "env = \"POPendulum-v0\"\nstepz = 10\n").expect("write");
-    let out = polab(&["train", "--config", typo.to_str().expect("utf-8"), "--out", dir.join("r").to_str().expect("utf-8")]);
+    let out = polab(&[
+        "train",
+        "--config",
+        typo.to_str().expect("utf-8"),
+        "--out",
+        dir.join("r").to_str().expect("utf-8"),
+    ]);
     assert_eq!(out.status.code(), Some(1));
-    assert!(stderr(&out).contains("unknown field `stepz`"), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("unknown field `stepz`"),
+        "{}",
+        stderr(&out)
+    );
 
-    let out = polab(&["train", "--env", "POPendulum-v0", "--cost-limit", "-3", "--out", dir.join("r").to_str().expect("utf-8")]);
+    let out = polab(&[
+        "train",
+        "--env",
+        "POPendulum-v0",
+        "--cost-limit",
+        "-3",
+        "--out",
+        dir.join("r").to_str().expect("utf-8"),
+    ]);
     assert!(stderr(&out).contains("cost_limit"), "{}", stderr(&out));
     let out = polab(&["train", "--encoder", "transformer"]);
     assert_eq!(out.status.code(), Some(2));
-    let out = polab(&["train", "--resume", dir.join("nothing-here").to_str().expect("utf-8")]);
+    let out = polab(&[
+        "train",
+        "--resume",
+        dir.join("nothing-here").to_str().expect("utf-8"),
+    ]);
     assert_eq!(out.status.code(), Some(1));
     assert!(stderr(&out).contains("resuming"), "{}", stderr(&out));
     std::fs::remove_dir_all(&dir).expect("cleanup");
@@ -86,11 +132,54 @@ fn bad_settings_are_clear_errors() {
 
 #[test]
 fn print_config_shows_every_setting_with_the_overrides_applied() {
-    let out = polab(&["train", "--env", "POCanon16-v0", "--encoder", "attention", "--cost-limit", "20", "--print-config"]);
+    let out = polab(&[
+        "train",
+        "--env",
+        "POCanon16-v0",
+        "--encoder",
+        "attention",
+        "--cost-limit",
+        "20",
+        "--print-config",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = String::from_utf8_lossy(&out.stdout);
     let value: toml::Table = toml::from_str(&text).expect("valid TOML");
     assert_eq!(value["env"].as_str(), Some("POCanon16-v0"));
     assert_eq!(value["agent"]["cost_limit"].as_float(), Some(20.0));
-    assert_eq!(value["agent"]["encoder"]["kind"].as_str(), Some("attention"));
+    assert_eq!(
+        value["agent"]["encoder"]["kind"].as_str(),
+        Some("attention")
+    );
+}
+
+#[test]
+fn sac_trains_end_to_end_on_the_partially_observable_half_cheetah_through_the_bridge() {
+    // Needs POLAB_PYTHON with Gymnasium and MuJoCo (scripts/test sets it up); without it the
+    // bridge's error fails this test, it does not skip.
+    let dir = scratch("cheetah");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let config = dir.join("cheetah.toml");
+    let text = "env = \"POHalfCheetah-v0\"\nsteps = 100\nepoch_length = 50\npretrain_steps = 40\n\
+                eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 25\n\
+                [agent]\nbatch_size = 8\ncost_limit = 5.0\n[agent.encoder]\nkind = \"mlp\"\nhidden = 16\n";
+    std::fs::write(&config, text).expect("config");
+    let out = dir.join("run");
+    let run = polab(&[
+        "train",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let rows = epoch_rows(&out);
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    let header: Vec<&str> = rows[0].split(',').collect();
+    let last: Vec<&str> = rows[2].split(',').collect();
+    let column = |name: &str| last[header.iter().position(|h| *h == name).expect("column")];
+    assert_eq!(column("step"), "100");
+    assert!(column("updates").parse::<u64>().expect("updates") > 0);
+    assert!(column("q_loss").parse::<f64>().expect("loss").is_finite());
+    std::fs::remove_dir_all(&dir).expect("cleanup");
 }
