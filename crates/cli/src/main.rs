@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod envs;
 mod train;
 
@@ -23,6 +24,9 @@ enum Command {
     /// List, run, render and benchmark the environments.
     #[command(subcommand)]
     Envs(envs::EnvsCommand),
+    /// Benchmarks of the learner.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Train one agent (safety-aware SAC) and write its metrics and checkpoints.
     Train(Box<train::TrainArgs>),
 }
@@ -41,5 +45,6 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Envs(command) => envs::run(command),
         Command::Train(args) => train::run(*args),
+        Command::Bench(command) => bench::run(command),
     }
 }

@@ -183,3 +183,37 @@ fn sac_trains_end_to_end_on_the_partially_observable_half_cheetah_through_the_br
     assert!(column("q_loss").parse::<f64>().expect("loss").is_finite());
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
+
+#[test]
+fn bench_agents_reports_a_row_per_encoder_length_and_constraint() {
+    let out = polab(&[
+        "bench",
+        "agents",
+        "--encoders",
+        "mlp,attention",
+        "--lengths",
+        "2,3",
+        "--hidden",
+        "8",
+        "--batch",
+        "8",
+        "--updates",
+        "1",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<Vec<&str>> = text
+        .lines()
+        .skip(2)
+        .map(|l| l.split_whitespace().collect())
+        .collect();
+    assert_eq!(rows.len(), 8, "{text}");
+    for row in &rows {
+        let updates: f64 = row[3].parse().expect("updates/s");
+        let params: usize = row[6].parse().expect("parameters");
+        assert!(updates > 0.0 && params > 0, "{row:?}");
+    }
+    // The constrained row of a cell counts the cost critics too.
+    let params = |i: usize| rows[i][6].parse::<usize>().expect("parameters");
+    assert!(params(1) > params(0));
+}
