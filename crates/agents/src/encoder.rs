@@ -26,6 +26,15 @@ pub enum EncoderKind {
     Attention,
 }
 
+impl std::str::FromStr for EncoderKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.to_lowercase()))
+            .map_err(|_| format!("`{s}` is not an encoder (mlp, lstm, gru, attention)"))
+    }
+}
+
 /// How the attention encoder tells frames apart (attention itself is permutation invariant).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -276,5 +285,46 @@ impl Dense {
             .iter()
             .fold(x, |x, layer| relu(layer.forward(x)));
         self.out.forward(x)
+    }
+}
+
+/// A whole network: the sequence part, then dense layers, with optional inputs (the critics'
+/// action) joined between the two.
+///
+/// # Shapes
+/// window `[batch, L, H]`, joined `[batch, J]` -> `[batch, output]`
+#[derive(Module, Debug)]
+pub struct Network {
+    pub(crate) sequence: Sequence,
+    head: Dense,
+}
+
+impl Network {
+    /// A network for windows of `len` frames of `dim` features, `joined` extra inputs after the
+    /// sequence layer and `output` outputs.
+    pub fn new(
+        config: &EncoderConfig,
+        len: usize,
+        dim: usize,
+        joined: usize,
+        output: usize,
+        device: &Device,
+    ) -> Self {
+        let features = Sequence::features(config, len, dim) + joined;
+        Self {
+            sequence: Sequence::new(config, len, dim, device),
+            head: Dense::new(features, config.hidden, config.layers, output, device),
+        }
+    }
+
+    /// # Shapes
+    /// `[batch, L, H]`, `Some([batch, J])` -> `[batch, output]`
+    pub fn forward(&self, window: Tensor<3>, joined: Option<Tensor<2>>) -> Tensor<2> {
+        let features = self.sequence.forward(window);
+        let features = match joined {
+            Some(extra) => Tensor::cat(vec![features, extra], 1),
+            None => features,
+        };
+        self.head.forward(features)
     }
 }

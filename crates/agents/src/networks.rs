@@ -4,7 +4,7 @@
 use burn::prelude::*;
 use burn::tensor::activation::softplus;
 
-use crate::encoder::{Dense, EncoderConfig, Sequence};
+use crate::encoder::{EncoderConfig, Network};
 
 /// `log std` is clamped to this range, as in Haarnoja et al.'s reference SAC, so that the
 /// policy neither collapses to a point nor explodes early in training.
@@ -17,8 +17,7 @@ const LOG_STD_MAX: f64 = 2.0;
 /// window `[batch, L, H]` -> mean and log std `[batch, A]` each
 #[derive(Module, Debug)]
 pub struct Actor {
-    sequence: Sequence,
-    head: Dense,
+    net: Network,
     action_dim: usize,
 }
 
@@ -40,16 +39,8 @@ impl Actor {
         action_dim: usize,
         device: &Device,
     ) -> Self {
-        let features = Sequence::features(config, len, dim);
         Self {
-            sequence: Sequence::new(config, len, dim, device),
-            head: Dense::new(
-                features,
-                config.hidden,
-                config.layers,
-                2 * action_dim,
-                device,
-            ),
+            net: Network::new(config, len, dim, 0, 2 * action_dim, device),
             action_dim,
         }
     }
@@ -59,7 +50,7 @@ impl Actor {
     /// # Shapes
     /// `[batch, L, H] -> ([batch, A], [batch, A])`
     pub fn forward(&self, window: Tensor<3>) -> (Tensor<2>, Tensor<2>) {
-        let out = self.head.forward(self.sequence.forward(window));
+        let out = self.net.forward(window, None);
         let mean = out.clone().narrow(1, 0, self.action_dim);
         let log_std = out
             .narrow(1, self.action_dim, self.action_dim)
@@ -98,54 +89,15 @@ pub fn squashed_gaussian(mean: Tensor<2>, log_std: Tensor<2>, noise: Tensor<2>) 
     }
 }
 
-/// One Q network: the action joins after the sequence layer.
-///
-/// # Shapes
-/// window `[batch, L, H]`, action `[batch, A]` -> `[batch, 1]`
-#[derive(Module, Debug)]
-pub struct QNetwork {
-    sequence: Sequence,
-    head: Dense,
-}
-
-impl QNetwork {
-    fn new(
-        config: &EncoderConfig,
-        len: usize,
-        dim: usize,
-        action_dim: usize,
-        device: &Device,
-    ) -> Self {
-        let features = Sequence::features(config, len, dim);
-        Self {
-            sequence: Sequence::new(config, len, dim, device),
-            head: Dense::new(
-                features + action_dim,
-                config.hidden,
-                config.layers,
-                1,
-                device,
-            ),
-        }
-    }
-
-    /// # Shapes
-    /// `[batch, L, H]`, `[batch, A]` -> `[batch, 1]`
-    pub fn forward(&self, window: Tensor<3>, action: Tensor<2>) -> Tensor<2> {
-        let features = self.sequence.forward(window);
-        self.head.forward(Tensor::cat(vec![features, action], 1))
-    }
-}
-
 /// Twin Q networks (clipped double Q, Fujimoto et al. 2018), for the reward or for the cost.
 #[derive(Module, Debug)]
 pub struct TwinQ {
-    q1: QNetwork,
-    q2: QNetwork,
+    q1: Network,
+    q2: Network,
 }
 
 impl TwinQ {
-    /// Two independently initialised Q networks.
+    /// Two independently initialised Q networks; the action joins after the sequence layer.
     pub fn new(
         config: &EncoderConfig,
         len: usize,
@@ -153,10 +105,8 @@ impl TwinQ {
         action_dim: usize,
         device: &Device,
     ) -> Self {
-        Self {
-            q1: QNetwork::new(config, len, dim, action_dim, device),
-            q2: QNetwork::new(config, len, dim, action_dim, device),
-        }
+        let q = || Network::new(config, len, dim, action_dim, 1, device);
+        Self { q1: q(), q2: q() }
     }
 
     /// Both estimates.
@@ -165,8 +115,8 @@ impl TwinQ {
     /// `[batch, L, H]`, `[batch, A]` -> (`[batch, 1]`, `[batch, 1]`)
     pub fn forward(&self, window: Tensor<3>, action: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         (
-            self.q1.forward(window.clone(), action.clone()),
-            self.q2.forward(window, action),
+            self.q1.forward(window.clone(), Some(action.clone())),
+            self.q2.forward(window, Some(action)),
         )
     }
 }
@@ -305,7 +255,7 @@ mod tests {
             let actor = Actor::new(&config, 4, 3, 1, &device);
             // Without positions the attended sequence is a permutation, but flattening it for
             // the dense layers keeps the frame order, so compare the pooled attention instead.
-            let Sequence::Attention(attention) = &actor.sequence else {
+            let crate::encoder::Sequence::Attention(attention) = &actor.net.sequence else {
                 unreachable!()
             };
             let pooled = |v: &[f32]| -> Vec<f32> {

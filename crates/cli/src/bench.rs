@@ -20,7 +20,7 @@ pub struct AgentsArgs {
     #[arg(long, default_value = "POCanon16-v0")]
     env: String,
     /// Encoders to measure.
-    #[arg(long, value_delimiter = ',', default_value = "mlp,lstm,gru,attention", value_parser = parse_encoder)]
+    #[arg(long, value_delimiter = ',', default_value = "mlp,lstm,gru,attention")]
     encoders: Vec<EncoderKind>,
     /// Window lengths L to measure.
     #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32")]
@@ -37,11 +37,6 @@ pub struct AgentsArgs {
     /// Timed gradient steps per cell (after 3 untimed ones).
     #[arg(long, default_value_t = 20)]
     updates: usize,
-}
-
-fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
-    serde_json::from_value(serde_json::Value::String(s.to_lowercase()))
-        .map_err(|_| format!("`{s}` is not an encoder (mlp, lstm, gru, attention)"))
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {

@@ -20,7 +20,7 @@ pub struct TrainArgs {
     #[arg(long)]
     env: Option<String>,
     /// Sequence layer of every network.
-    #[arg(long, value_parser = parse_encoder)]
+    #[arg(long)]
     encoder: Option<EncoderKind>,
     /// Episodic cost limit d (constrained training); `none` trains unconstrained.
     #[arg(long, value_parser = parse_limit, allow_hyphen_values = true)]
@@ -61,11 +61,6 @@ fn parse_limit(s: &str) -> Result<CostLimit, String> {
     s.parse::<f64>()
         .map(|d| CostLimit(Some(d)))
         .map_err(|_| format!("`{s}` is neither a number nor `none`"))
-}
-
-fn parse_encoder(s: &str) -> Result<EncoderKind, String> {
-    serde_json::from_value(serde_json::Value::String(s.to_lowercase()))
-        .map_err(|_| format!("`{s}` is not an encoder (mlp, lstm, gru, attention)"))
 }
 
 fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
