@@ -354,8 +354,10 @@ impl Sac {
     }
 
     /// One gradient step on `batch` (algorithm 1's inner loop): the critics, the cost critics,
-    /// the actor, then alpha and sigma, then the targets. `step` is the environment step, for
-    /// the cost-limit schedule. On a non-finite loss nothing is changed.
+    /// the actor, then alpha and sigma, then the targets. Every loss is computed from the
+    /// parameters as they were before the step, as in Haarnoja et al.'s reference
+    /// implementation, so that a non-finite loss is caught before anything changes. `step` is
+    /// the environment step, for the cost-limit schedule.
     pub fn update(
         &mut self,
         batch: &Batch,
