@@ -160,6 +160,8 @@ fn derive_seed(seed: u64, stream: u64, index: u64) -> u64 {
 
 const TRAIN_EPISODES: u64 = 1;
 const EVAL_EPISODES: u64 = 2;
+/// The episode length assumed for the cost limit when an id has no time limit.
+const UNLIMITED_HORIZON: usize = 1000;
 /// A progress event every this many steps.
 const PROGRESS_EVERY: u64 = 250;
 
@@ -197,7 +199,7 @@ impl Trainer {
             len,
             obs: env.observation_space().dim(),
             action: env.action_space().dim(),
-            horizon: spec.max_episode_steps.unwrap_or(1000),
+            horizon: spec.max_episode_steps.unwrap_or(UNLIMITED_HORIZON),
         };
         let heuristic = match config.pretrain_policy {
             PretrainPolicy::Random => None,
