@@ -228,9 +228,17 @@ pub struct ParamCounts {
 }
 
 impl Sac {
-    /// A learner with freshly initialised networks on `device`, a base (non-autodiff) device;
-    /// gradients are taken on its autodiff twin. Seed the device first for reproducible weights.
-    pub fn new(config: SacConfig, dims: Dims, device: &Device) -> Result<Self, String> {
+    /// A learner with networks initialised from `seed` on `device`, a base (non-autodiff)
+    /// device; gradients are taken on its autodiff twin.
+    pub fn new(config: SacConfig, dims: Dims, device: &Device, seed: u64) -> Result<Self, String> {
+        // Burn draws initial weights from one process-wide generator: seeding it and drawing
+        // every weight under one lock keeps learners built on parallel threads (tests, a worker
+        // running several jobs) reproducible.
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        device.seed(seed);
         config.validate()?;
         let base = device.clone();
         let ad = base.clone().autodiff();
@@ -239,7 +247,22 @@ impl Sac {
                 .with_epsilon(config.adam_epsilon as f32)
                 .init()
         };
-        let twin = || TwinQ::new(&config.encoder, dims.len, dims.obs, dims.action, &ad);
+        let twin = || {
+            materialized(TwinQ::new(
+                &config.encoder,
+                dims.len,
+                dims.obs,
+                dims.action,
+                &ad,
+            ))
+        };
+        let actor = materialized(Actor::new(
+            &config.encoder,
+            dims.len,
+            dims.obs,
+            dims.action,
+            &ad,
+        ));
         let critic = twin();
         let safety = config.cost_limit.map(|d| {
             let critic = twin();
@@ -252,7 +275,7 @@ impl Sac {
             }
         });
         Ok(Self {
-            actor: Actor::new(&config.encoder, dims.len, dims.obs, dims.action, &ad),
+            actor,
             target: critic.valid(),
             critic,
             actor_optim: optim(),
@@ -505,6 +528,19 @@ impl Sac {
     }
 }
 
+/// `module` with every parameter drawn now. Burn initialises parameters lazily, at first use,
+/// which would draw from its generator outside the lock held in [`Sac::new`].
+fn materialized<M: Module>(module: M) -> M {
+    struct Touch;
+    impl burn::module::ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    module.visit(&mut Touch);
+    module
+}
+
 /// The dual variables and counters of a checkpoint.
 #[derive(Serialize, Deserialize)]
 struct Duals {
@@ -568,7 +604,8 @@ impl Sac {
         let err = |what: &str, e: &dyn std::fmt::Display| {
             format!("loading {what} from {}: {e}", dir.display())
         };
-        let mut sac = Self::new(config, dims, device)?;
+        // The weights are overwritten by the checkpoint's, so the seed does not matter.
+        let mut sac = Self::new(config, dims, device, 0)?;
         sac.actor = sac
             .actor
             .try_load_file(dir.join("actor.bpk"))

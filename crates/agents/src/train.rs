@@ -210,8 +210,8 @@ impl Trainer {
                 ))
             })?),
         };
-        device.seed(config.seed);
-        let sac = Sac::new(config.agent.clone(), dims, device).map_err(TrainError::Config)?;
+        let sac = Sac::new(config.agent.clone(), dims, device, config.seed)
+            .map_err(TrainError::Config)?;
         Ok(Self {
             replay: ReplayBuffer::new(len, dims.obs, dims.action, config.replay_capacity),
             window: Window::new(len, dims.obs),

@@ -91,8 +91,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
                     action,
                     horizon: spec.max_episode_steps.unwrap_or(1000),
                 };
-                device.seed(0);
-                let mut sac = Sac::new(config, dims, &device).map_err(anyhow::Error::msg)?;
+                let mut sac = Sac::new(config, dims, &device, 0).map_err(anyhow::Error::msg)?;
                 let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
                 let mut time_update = || -> anyhow::Result<f64> {
                     let batch = replay.sample(args.batch, &mut rng);
