@@ -1,0 +1,210 @@
+//! A typed client of the REST API.
+
+use std::time::Duration;
+
+use reqwest::{RequestBuilder, StatusCode};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::{
+    Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution, ExecutionDetail,
+    ExecutionFilter, Experiment, ExperimentSpec, Finish, Health, Heartbeat, HeartbeatResponse, Job,
+    NewToken, Page, RunEvent, Series, TokenRequest,
+};
+
+/// Why a call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The server could not be reached, or the connection broke: worth retrying.
+    #[error("cannot reach the server: {0}")]
+    Unreachable(#[source] reqwest::Error),
+    /// The server answered with an error status.
+    #[error("{status}: {message}")]
+    Status {
+        /// The status.
+        status: StatusCode,
+        /// The server's error message.
+        message: String,
+    },
+    /// The answer could not be read.
+    #[error("unexpected answer: {0}")]
+    Decode(#[source] reqwest::Error),
+}
+
+impl ClientError {
+    /// Whether trying again later may succeed (network trouble, or the server failing or
+    /// restarting), rather than the request being refused.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            Self::Unreachable(_) => true,
+            Self::Status { status, .. } => {
+                status.is_server_error() || *status == StatusCode::TOO_MANY_REQUESTS
+            }
+            Self::Decode(_) => false,
+        }
+    }
+
+    /// The status, if the server answered.
+    pub fn status(&self) -> Option<StatusCode> {
+        match self {
+            Self::Status { status, .. } => Some(*status),
+            _ => None,
+        }
+    }
+}
+
+/// A client of one server, with an optional API token.
+#[derive(Debug, Clone)]
+pub struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: Option<String>,
+}
+
+impl Client {
+    /// A client of the server at `base` (such as `http://127.0.0.1:8080`).
+    pub fn new(base: &str, token: Option<String>) -> Self {
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(60))
+            .connect_timeout(Duration::from_secs(5))
+            .build()
+            .unwrap_or_default();
+        Self {
+            http,
+            base: base.trim_end_matches('/').to_owned(),
+            token,
+        }
+    }
+
+    /// The server's address.
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    fn request(&self, method: reqwest::Method, path: &str) -> RequestBuilder {
+        let builder = self.http.request(method, format!("{}{path}", self.base));
+        match &self.token {
+            Some(token) => builder.bearer_auth(token),
+            None => builder,
+        }
+    }
+
+    async fn send<T: DeserializeOwned>(builder: RequestBuilder) -> Result<T, ClientError> {
+        let response = builder.send().await.map_err(ClientError::Unreachable)?;
+        let status = response.status();
+        if status.is_success() {
+            return response.json().await.map_err(ClientError::Decode);
+        }
+        let text = response.text().await.map_err(ClientError::Unreachable)?;
+        let message = serde_json::from_str::<ErrorBody>(&text).map_or(text, |body| body.error);
+        Err(ClientError::Status { status, message })
+    }
+
+    async fn get<T: DeserializeOwned>(&self, path: &str) -> Result<T, ClientError> {
+        Self::send(self.request(reqwest::Method::GET, path)).await
+    }
+
+    async fn post<T: DeserializeOwned>(
+        &self,
+        path: &str,
+        body: &impl Serialize,
+    ) -> Result<T, ClientError> {
+        Self::send(self.request(reqwest::Method::POST, path).json(body)).await
+    }
+
+    /// `GET /api/health`.
+    pub async fn health(&self) -> Result<Health, ClientError> {
+        self.get("/api/health").await
+    }
+
+    /// `POST /api/experiments`: submits an experiment.
+    pub async fn submit(&self, spec: &ExperimentSpec) -> Result<Experiment, ClientError> {
+        self.post("/api/experiments", spec).await
+    }
+
+    /// `GET /api/experiments`.
+    pub async fn experiments(&self) -> Result<Vec<Experiment>, ClientError> {
+        self.get("/api/experiments").await
+    }
+
+    /// `GET /api/experiments/{id}`.
+    pub async fn experiment(&self, id: i64) -> Result<Experiment, ClientError> {
+        self.get(&format!("/api/experiments/{id}")).await
+    }
+
+    /// `GET /api/experiments/{id}/jobs`.
+    pub async fn jobs(&self, experiment: i64) -> Result<Vec<Job>, ClientError> {
+        self.get(&format!("/api/experiments/{experiment}/jobs"))
+            .await
+    }
+
+    /// `POST /api/experiments/{id}/cancel`.
+    pub async fn cancel(&self, id: i64) -> Result<Experiment, ClientError> {
+        self.post(&format!("/api/experiments/{id}/cancel"), &())
+            .await
+    }
+
+    /// `POST /api/jobs/claim`: leases the next job this worker may run.
+    pub async fn claim(&self, request: &ClaimRequest) -> Result<ClaimResponse, ClientError> {
+        self.post("/api/jobs/claim", request).await
+    }
+
+    /// `POST /api/jobs/{id}/heartbeat`: renews the lease.
+    pub async fn heartbeat(
+        &self,
+        job: i64,
+        beat: &Heartbeat,
+    ) -> Result<HeartbeatResponse, ClientError> {
+        self.post(&format!("/api/jobs/{job}/heartbeat"), beat).await
+    }
+
+    /// `POST /api/jobs/{id}/batches`: uploads metrics.
+    pub async fn upload(&self, job: i64, batch: &Batch) -> Result<BatchResponse, ClientError> {
+        self.post(&format!("/api/jobs/{job}/batches"), batch).await
+    }
+
+    /// `POST /api/jobs/{id}/finish`: ends the attempt.
+    pub async fn finish(&self, job: i64, finish: &Finish) -> Result<Job, ClientError> {
+        self.post(&format!("/api/jobs/{job}/finish"), finish).await
+    }
+
+    /// `GET /api/executions`, filtered, sorted and paged.
+    pub async fn executions(
+        &self,
+        filter: &ExecutionFilter,
+    ) -> Result<Page<Execution>, ClientError> {
+        Self::send(
+            self.request(reqwest::Method::GET, "/api/executions")
+                .query(&filter.to_query()),
+        )
+        .await
+    }
+
+    /// `GET /api/executions/{id}`.
+    pub async fn execution(&self, id: i64) -> Result<ExecutionDetail, ClientError> {
+        self.get(&format!("/api/executions/{id}")).await
+    }
+
+    /// `GET /api/executions/{id}/series?name=...`: one metric series in full.
+    pub async fn series(&self, execution: i64, name: &str) -> Result<Series, ClientError> {
+        Self::send(
+            self.request(
+                reqwest::Method::GET,
+                &format!("/api/executions/{execution}/series"),
+            )
+            .query(&[("name", name)]),
+        )
+        .await
+    }
+
+    /// `GET /api/executions/{id}/events`.
+    pub async fn events(&self, execution: i64) -> Result<Vec<RunEvent>, ClientError> {
+        self.get(&format!("/api/executions/{execution}/events"))
+            .await
+    }
+
+    /// `POST /api/tokens`: a new API token (admin only).
+    pub async fn create_token(&self, request: &TokenRequest) -> Result<NewToken, ClientError> {
+        self.post("/api/tokens", request).await
+    }
+}

@@ -1,0 +1,599 @@
+//! The REST API of polab's experiment platform: the request and response types that the server,
+//! the runner workers and the CLI share, and [`Client`], a typed client of it.
+//!
+//! Times are Unix times in milliseconds. Training configurations travel as JSON objects (a
+//! `TrainConfig` of polab-agents), so that this crate and the server need no learner to pass
+//! them on; the server checks them through the validator it is given.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use utoipa::ToSchema;
+
+mod client;
+mod spec;
+
+pub use client::{Client, ClientError};
+pub use spec::{ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
+
+/// The header-free error body of every 4xx and 5xx answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    /// What went wrong, for a person.
+    pub error: String,
+}
+
+/// An experiment as submitted: a base training configuration, a grid of hyperparameters and
+/// seeds. It expands into one job per grid point and seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    /// A name for people.
+    pub name: String,
+    /// Free labels to filter executions by.
+    #[serde(default)]
+    pub tags: Vec<String>,
+    /// The base training configuration (a polab-agents `TrainConfig`; omitted fields take their
+    /// defaults).
+    #[serde(default = "empty_object")]
+    #[schema(value_type = Object)]
+    pub config: Value,
+    /// Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and the
+    /// values it takes. Every combination becomes a job.
+    #[serde(default)]
+    #[schema(value_type = BTreeMap<String, Vec<Object>>)]
+    pub grid: BTreeMap<String, Vec<Value>>,
+    /// Seeds: each grid point runs once per seed.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// Higher runs first; equal priorities run in submission order.
+    #[serde(default)]
+    pub priority: i64,
+    /// How many leases of a job may expire (a worker that vanished) before it fails.
+    #[serde(default = "default_max_attempts")]
+    pub max_attempts: u32,
+    /// Only workers running this image may take the jobs.
+    #[serde(default)]
+    pub image: Option<String>,
+    /// Only workers of this code version (git commit) may take the jobs.
+    #[serde(default)]
+    pub version: Option<String>,
+}
+
+fn empty_object() -> Value {
+    Value::Object(Map::new())
+}
+
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+fn default_max_attempts() -> u32 {
+    3
+}
+
+/// The state of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobState {
+    /// Waiting for a worker.
+    Queued,
+    /// Leased to a worker.
+    Running,
+    /// Trained to the end.
+    Succeeded,
+    /// Failed for good (an error, or too many expired leases).
+    Failed,
+    /// Cancelled by a user.
+    Cancelled,
+}
+
+/// The state of an execution (one attempt at a job).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ExecutionState {
+    /// A worker holds the lease.
+    Running,
+    /// Trained to the end.
+    Succeeded,
+    /// Stopped by an error.
+    Failed,
+    /// The lease expired: the worker vanished.
+    Lost,
+    /// The worker handed the job back (it was stopping, for example a preempted VM).
+    Released,
+    /// Stopped because its experiment was cancelled.
+    Cancelled,
+}
+
+macro_rules! text_enum {
+    ($ty:ty { $($variant:ident => $text:literal),* $(,)? }) => {
+        impl $ty {
+            /// The name stored and sent for this value.
+            pub fn as_str(self) -> &'static str {
+                match self { $(Self::$variant => $text),* }
+            }
+        }
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                match s {
+                    $($text => Ok(Self::$variant),)*
+                    _ => Err(format!(
+                        "unknown {} `{s}`, expected one of: {}",
+                        stringify!($ty),
+                        [$($text),*].join(", ")
+                    )),
+                }
+            }
+        }
+    };
+}
+
+text_enum!(JobState { Queued => "queued", Running => "running", Succeeded => "succeeded",
+    Failed => "failed", Cancelled => "cancelled" });
+text_enum!(ExecutionState { Running => "running", Succeeded => "succeeded", Failed => "failed",
+    Lost => "lost", Released => "released", Cancelled => "cancelled" });
+text_enum!(Role { Worker => "worker", Submitter => "submitter", Admin => "admin" });
+
+/// An experiment and how far its jobs have come.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Experiment {
+    /// Its id.
+    pub id: i64,
+    /// Its name.
+    pub name: String,
+    /// Its labels.
+    pub tags: Vec<String>,
+    /// When it was submitted.
+    pub created_at: i64,
+    /// The spec it was submitted with.
+    pub spec: ExperimentSpec,
+    /// Jobs per state.
+    pub jobs: JobCounts,
+}
+
+/// How many jobs are in each state.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct JobCounts {
+    /// Waiting for a worker.
+    pub queued: u64,
+    /// Leased to a worker.
+    pub running: u64,
+    /// Done.
+    pub succeeded: u64,
+    /// Failed for good.
+    pub failed: u64,
+    /// Cancelled.
+    pub cancelled: u64,
+}
+
+impl JobCounts {
+    /// All jobs.
+    pub fn total(&self) -> u64 {
+        self.queued + self.running + self.succeeded + self.failed + self.cancelled
+    }
+
+    /// Whether every job has come to an end.
+    pub fn finished(&self) -> bool {
+        self.queued + self.running == 0
+    }
+
+    /// Adds `n` jobs in `state`.
+    pub fn add(&mut self, state: JobState, n: u64) {
+        *match state {
+            JobState::Queued => &mut self.queued,
+            JobState::Running => &mut self.running,
+            JobState::Succeeded => &mut self.succeeded,
+            JobState::Failed => &mut self.failed,
+            JobState::Cancelled => &mut self.cancelled,
+        } += n;
+    }
+}
+
+/// One job: a grid point and seed of an experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Job {
+    /// Its id.
+    pub id: i64,
+    /// The experiment it belongs to.
+    pub experiment_id: i64,
+    /// Its state.
+    pub state: JobState,
+    /// Claims so far; the current or last execution's attempt number.
+    pub attempt: u32,
+    /// The grid point and seed (dotted paths to values).
+    #[schema(value_type = Object)]
+    pub params: Map<String, Value>,
+    /// Environment id.
+    pub env: String,
+    /// Encoder kind.
+    pub encoder: String,
+    /// Seed.
+    pub seed: u64,
+    /// The last error, if it failed.
+    pub error: Option<String>,
+}
+
+/// What a worker says when it asks for a job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ClaimRequest {
+    /// The worker's name, unique among the workers (host and slot, say).
+    pub worker: String,
+    /// The worker's code version (git commit).
+    pub version: String,
+    /// The image the worker runs in, if any.
+    #[serde(default)]
+    pub image: Option<String>,
+}
+
+/// A job leased to a worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Claim {
+    /// The job.
+    pub job_id: i64,
+    /// The attempt this lease is for: every later call about the job names it.
+    pub attempt: u32,
+    /// The execution that records this attempt.
+    pub execution_id: i64,
+    /// The resolved training configuration.
+    #[schema(value_type = Object)]
+    pub config: Value,
+    /// The lease runs out this many seconds after the claim or the last heartbeat.
+    pub lease_seconds: f64,
+}
+
+/// The answer to a claim: a job, or none when the queue holds nothing for this worker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ClaimResponse {
+    /// The leased job.
+    pub claim: Option<Claim>,
+}
+
+/// A worker's sign of life for the job it runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Heartbeat {
+    /// The attempt the worker holds.
+    pub attempt: u32,
+}
+
+/// The answer to a heartbeat.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct HeartbeatResponse {
+    /// The job was cancelled: stop it and report `cancelled`.
+    pub cancel: bool,
+    /// The renewed lease's length.
+    pub lease_seconds: f64,
+}
+
+/// One metric value.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Point {
+    /// The series, such as `test/return` or `train/episode_return`.
+    pub name: String,
+    /// The position in its series (the epoch, or the episode number): a series holds each once.
+    pub idx: i64,
+    /// Environment steps when it was measured.
+    pub step: i64,
+    /// Seconds of training when it was measured.
+    pub wall_time: f64,
+    /// The value; must be finite.
+    pub value: f64,
+}
+
+/// A batch of metrics from a worker. Batches of an attempt are numbered from 0; a batch sent
+/// again (its answer was lost) is stored once.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Batch {
+    /// The attempt the worker holds.
+    pub attempt: u32,
+    /// The batch's number within the attempt.
+    pub seq: i64,
+    /// Metric values.
+    #[serde(default)]
+    pub points: Vec<Point>,
+    /// Run events (start, checkpoints, end) as JSON objects.
+    #[serde(default)]
+    #[schema(value_type = Vec<Object>)]
+    pub events: Vec<Value>,
+}
+
+/// The answer to a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct BatchResponse {
+    /// False when the batch had been stored before (a resend).
+    pub stored: bool,
+}
+
+/// How an attempt ended, from the worker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    /// Trained to the end.
+    Succeeded,
+    /// Stopped by an error: the job fails.
+    Failed,
+    /// Handed back unfinished: the job is queued again.
+    Released,
+    /// Stopped after a cancel.
+    Cancelled,
+}
+
+/// The end of an attempt.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Finish {
+    /// The attempt the worker holds.
+    pub attempt: u32,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// The error, when it failed.
+    #[serde(default)]
+    pub error: Option<String>,
+}
+
+/// One execution: an attempt at a job, with what ran it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Execution {
+    /// Its id.
+    pub id: i64,
+    /// The job.
+    pub job_id: i64,
+    /// The experiment.
+    pub experiment_id: i64,
+    /// The attempt number.
+    pub attempt: u32,
+    /// Its state.
+    pub state: ExecutionState,
+    /// The worker that ran it.
+    pub worker: String,
+    /// The worker's code version.
+    pub version: String,
+    /// The worker's image.
+    pub image: Option<String>,
+    /// Environment id.
+    pub env: String,
+    /// Encoder kind.
+    pub encoder: String,
+    /// Seed.
+    pub seed: u64,
+    /// The job's grid point and seed.
+    #[schema(value_type = Object)]
+    pub params: Map<String, Value>,
+    /// When it started.
+    pub started_at: i64,
+    /// When it ended.
+    pub ended_at: Option<i64>,
+    /// The error, if it failed.
+    pub error: Option<String>,
+}
+
+/// An execution with its resolved configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ExecutionDetail {
+    /// The execution.
+    #[serde(flatten)]
+    pub execution: Execution,
+    /// The resolved training configuration.
+    #[schema(value_type = Object)]
+    pub config: Value,
+    /// The series it holds and their lengths.
+    pub series: Vec<SeriesInfo>,
+}
+
+/// A metric series' name and length.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct SeriesInfo {
+    /// The series.
+    pub name: String,
+    /// Points in it.
+    pub points: u64,
+}
+
+/// A page of results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Page<T> {
+    /// Results matching the filter, in all pages.
+    pub total: u64,
+    /// This page's results.
+    pub items: Vec<T>,
+}
+
+/// One metric series, column by column (compact for long series).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Series {
+    /// The series.
+    pub name: String,
+    /// Positions in the series.
+    pub idx: Vec<i64>,
+    /// Environment steps.
+    pub step: Vec<i64>,
+    /// Seconds of training.
+    pub wall_time: Vec<f64>,
+    /// Values.
+    pub value: Vec<f64>,
+}
+
+/// A stored run event.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunEvent {
+    /// The batch it came in.
+    pub seq: i64,
+    /// The event.
+    #[schema(value_type = Object)]
+    pub body: Value,
+}
+
+/// What an API token may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Claim jobs and report on them.
+    Worker,
+    /// Submit and cancel experiments.
+    Submitter,
+    /// Everything, tokens included.
+    Admin,
+}
+
+impl Role {
+    /// Whether a token of this role may do what `needed` may.
+    pub fn allows(self, needed: Role) -> bool {
+        self == Role::Admin || self == needed
+    }
+}
+
+/// A request for a new API token.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TokenRequest {
+    /// What it may do.
+    pub role: Role,
+    /// A name for people (who or what holds it).
+    #[serde(default)]
+    pub name: String,
+}
+
+/// A new API token. The secret is shown once: the server keeps only its hash.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct NewToken {
+    /// Its id.
+    pub id: i64,
+    /// What it may do.
+    pub role: Role,
+    /// The secret, for `Authorization: Bearer ...`.
+    pub token: String,
+}
+
+/// The server's version and settings a client may need.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    /// `ok`.
+    pub status: String,
+    /// The server's version.
+    pub version: String,
+    /// The store: `postgres` or `sqlite`.
+    pub database: String,
+}
+
+/// Filters of the executions list, as query parameters. Hyperparameters filter as
+/// `param.PATH=VALUE` (for example `param.agent.cost_limit=20`), where VALUE is JSON or a bare
+/// string.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ExecutionFilter {
+    /// Only this experiment's.
+    pub experiment: Option<i64>,
+    /// Only this environment id.
+    pub env: Option<String>,
+    /// Only this encoder kind.
+    pub encoder: Option<String>,
+    /// Only this state.
+    pub state: Option<ExecutionState>,
+    /// Only executions whose experiment has this tag.
+    pub tag: Option<String>,
+    /// Dotted hyperparameter paths and the JSON value each must have.
+    pub params: Vec<(String, Value)>,
+    /// Sort key (`id`, `started_at`, `ended_at`, `env`, `encoder`, `seed`, `state`), `-` in front
+    /// for descending; `-id` when absent.
+    pub sort: Option<String>,
+    /// Page size (at most 1000; 100 when absent).
+    pub limit: Option<u64>,
+    /// Results to skip.
+    pub offset: Option<u64>,
+}
+
+impl ExecutionFilter {
+    /// The filter as query pairs.
+    pub fn to_query(&self) -> Vec<(String, String)> {
+        let mut q = Vec::new();
+        let mut put = |k: &str, v: Option<String>| {
+            if let Some(v) = v {
+                q.push((k.to_owned(), v));
+            }
+        };
+        put("experiment", self.experiment.map(|v| v.to_string()));
+        put("env", self.env.clone());
+        put("encoder", self.encoder.clone());
+        put("state", self.state.map(|s| s.as_str().to_owned()));
+        put("tag", self.tag.clone());
+        put("sort", self.sort.clone());
+        put("limit", self.limit.map(|v| v.to_string()));
+        put("offset", self.offset.map(|v| v.to_string()));
+        for (path, value) in &self.params {
+            q.push((format!("param.{path}"), value.to_string()));
+        }
+        q
+    }
+
+    /// Parses query pairs, naming the first that is not understood.
+    pub fn from_query(pairs: &[(String, String)]) -> Result<Self, String> {
+        let mut f = Self::default();
+        let int = |k: &str, v: &str| {
+            v.parse::<u64>()
+                .map_err(|_| format!("query parameter `{k}` must be a non-negative integer"))
+        };
+        for (k, v) in pairs {
+            match k.as_str() {
+                "experiment" => f.experiment = Some(int(k, v)? as i64),
+                "env" => f.env = Some(v.clone()),
+                "encoder" => f.encoder = Some(v.clone()),
+                "state" => f.state = Some(v.parse()?),
+                "tag" => f.tag = Some(v.clone()),
+                "sort" => f.sort = Some(v.clone()),
+                "limit" => f.limit = Some(int(k, v)?),
+                "offset" => f.offset = Some(int(k, v)?),
+                _ => match k.strip_prefix("param.") {
+                    Some(path) if !path.is_empty() => {
+                        let value = serde_json::from_str(v).unwrap_or(Value::String(v.clone()));
+                        f.params.push((path.to_owned(), value));
+                    }
+                    _ => return Err(format!("unknown query parameter `{k}`")),
+                },
+            }
+        }
+        Ok(f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn filters_round_trip_through_the_query() {
+        let f = ExecutionFilter {
+            experiment: Some(3),
+            env: Some("POCanon16-v0".into()),
+            state: Some(ExecutionState::Lost),
+            params: vec![
+                ("agent.cost_limit".into(), Value::from(20.0)),
+                ("agent.encoder.kind".into(), Value::from("gru")),
+            ],
+            sort: Some("-started_at".into()),
+            limit: Some(10),
+            ..Default::default()
+        };
+        assert_eq!(ExecutionFilter::from_query(&f.to_query()), Ok(f));
+        let bare = ExecutionFilter::from_query(&[("param.env".into(), "POSail20-v0".into())]);
+        assert_eq!(
+            bare.map(|f| f.params),
+            Ok(vec![("env".into(), Value::from("POSail20-v0"))])
+        );
+        let err = ExecutionFilter::from_query(&[("colour".into(), "red".into())]);
+        assert_eq!(err, Err("unknown query parameter `colour`".into()));
+        assert!(ExecutionFilter::from_query(&[("state".into(), "asleep".into())]).is_err());
+    }
+
+    #[test]
+    fn roles_allow_their_own_and_admin_everything() {
+        assert!(Role::Admin.allows(Role::Worker));
+        assert!(Role::Worker.allows(Role::Worker));
+        assert!(!Role::Worker.allows(Role::Submitter));
+        assert!(!Role::Submitter.allows(Role::Admin));
+    }
+}

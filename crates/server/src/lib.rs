@@ -1,0 +1,146 @@
+//! polab's experiment server: experiments expanded into a job queue, leases for workers,
+//! idempotent metric ingest and queries, over a REST API (thesis 7.3), on PostgreSQL or on
+//! the embedded SQLite store.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! use polab_server::{AppState, Settings, Store};
+//! let store = Store::connect("sqlite::memory:").await?;
+//! let state = AppState::new(store, Settings::default(), std::sync::Arc::new(Ok));
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:8080").await?;
+//! polab_server::serve(listener, state, std::future::pending()).await?;
+//! # Ok(()) }
+//! ```
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use polab_api::{NewToken, Role};
+use rand::RngCore;
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+mod error;
+mod routes;
+pub mod store;
+#[cfg(feature = "testing")]
+pub mod testing;
+
+pub use error::ApiError;
+pub use routes::{openapi, router};
+pub use store::{Dialect, Store, StoreError};
+
+/// Turns a job's training configuration into its resolved form (every default filled in), or
+/// says why it is invalid. The server has no learner of its own: `polab serve` passes the
+/// agents' check.
+pub type Resolver = Arc<dyn Fn(Value) -> Result<Value, String> + Send + Sync>;
+
+/// The server's settings.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// How long a lease lasts without a heartbeat.
+    pub lease: Duration,
+    /// Whether reads need a token too.
+    pub protect_reads: bool,
+    /// The largest request body accepted.
+    pub max_body_bytes: usize,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            lease: Duration::from_secs(60),
+            protect_reads: false,
+            max_body_bytes: 8 << 20,
+        }
+    }
+}
+
+/// What every request handler shares.
+#[derive(Clone)]
+pub struct AppState {
+    store: Store,
+    settings: Arc<Settings>,
+    resolve: Resolver,
+}
+
+impl AppState {
+    /// The state of a server over `store`.
+    pub fn new(store: Store, settings: Settings, resolve: Resolver) -> Self {
+        Self {
+            store,
+            settings: Arc::new(settings),
+            resolve,
+        }
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+}
+
+/// Serves the API on `listener` until `shutdown` completes, expiring leases meanwhile.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let renewed = state
+        .store
+        .renew_all_leases(state.settings.lease)
+        .await
+        .map_err(std::io::Error::other)?;
+    if renewed > 0 {
+        tracing::info!(
+            renewed,
+            "renewed the leases of running jobs after a restart"
+        );
+    }
+    let reaper_store = state.store.clone();
+    let period =
+        (state.settings.lease / 4).clamp(Duration::from_millis(100), Duration::from_secs(5));
+    let reaper = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tick.tick().await;
+            match reaper_store.expire_leases().await {
+                Ok(e) if e.requeued + e.failed > 0 => {
+                    tracing::warn!(requeued = e.requeued, failed = e.failed, "leases expired");
+                }
+                Ok(_) => {}
+                Err(e) => tracing::error!(error = %e, "expiring leases failed"),
+            }
+        }
+    });
+    let served = axum::serve(listener, router(state))
+        .with_graceful_shutdown(shutdown)
+        .await;
+    reaper.abort();
+    served
+}
+
+/// The hash a token is stored by. Tokens are 256 random bits, so a fast hash suffices: there is
+/// no password to guess, and a slow hash would only slow every request.
+pub fn hash_token(secret: &str) -> String {
+    Sha256::digest(secret.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Creates a token; its secret is in the answer and nowhere else.
+pub async fn create_token(store: &Store, role: Role, name: &str) -> Result<NewToken, StoreError> {
+    let mut bytes = [0u8; 32];
+    rand::rng().fill_bytes(&mut bytes);
+    let secret: String = std::iter::once("polab_".to_owned())
+        .chain(bytes.iter().map(|b| format!("{b:02x}")))
+        .collect();
+    let id = store.create_token(&hash_token(&secret), role, name).await?;
+    Ok(NewToken {
+        id,
+        role,
+        token: secret,
+    })
+}

@@ -1,0 +1,138 @@
+//! What the platform's tests share: a fresh database on either store, and a server on a free
+//! local port (feature `testing`).
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use polab_api::{Client, Role};
+use sqlx::Connection;
+
+use crate::{AppState, Dialect, Resolver, Settings, Store};
+
+/// The variable that names the PostgreSQL server of the tests (`scripts/test` starts one).
+pub const POSTGRES_VAR: &str = "POLAB_TEST_POSTGRES";
+
+/// A database that lives as long as this value (a SQLite file in a temporary directory, or a
+/// new database on the test PostgreSQL server).
+pub struct TestDatabase {
+    /// Its URL.
+    pub url: String,
+    _dir: Option<tempfile::TempDir>,
+}
+
+/// A new, empty database on `dialect`. PostgreSQL needs [`POSTGRES_VAR`]: without it this
+/// panics rather than skip, so that no PostgreSQL test passes unrun.
+pub async fn database(dialect: Dialect) -> TestDatabase {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, Ordering::Relaxed);
+    match dialect {
+        Dialect::Sqlite => {
+            let dir = tempfile::tempdir().expect("a temporary directory");
+            let url = format!("sqlite://{}", dir.path().join("polab.db").display());
+            TestDatabase {
+                url,
+                _dir: Some(dir),
+            }
+        }
+        Dialect::Postgres => {
+            let base = std::env::var(POSTGRES_VAR).unwrap_or_else(|_| {
+                panic!(
+                    "{POSTGRES_VAR} must name a PostgreSQL server: run the tests with scripts/test"
+                )
+            });
+            sqlx::any::install_default_drivers();
+            let mut conn = sqlx::AnyConnection::connect(&base)
+                .await
+                .expect("the test PostgreSQL server answers");
+            let name = format!("polab_test_{}_{n}", std::process::id());
+            sqlx::query(&format!("DROP DATABASE IF EXISTS {name}"))
+                .execute(&mut conn)
+                .await
+                .expect("drop an old test database");
+            sqlx::query(&format!("CREATE DATABASE {name}"))
+                .execute(&mut conn)
+                .await
+                .expect("create a test database");
+            let (head, _) = base.rsplit_once('/').expect("a URL with a database name");
+            TestDatabase {
+                url: format!("{head}/{name}"),
+                _dir: None,
+            }
+        }
+    }
+}
+
+/// Both stores, PostgreSQL first.
+pub const DIALECTS: [Dialect; 2] = [Dialect::Postgres, Dialect::Sqlite];
+
+/// A running server and what a test needs to talk to it.
+pub struct TestServer {
+    /// Its address.
+    pub addr: SocketAddr,
+    /// Its store.
+    pub store: Store,
+    /// A client with a worker token.
+    pub worker: Client,
+    /// A client with a submitter token.
+    pub submitter: Client,
+    /// A client without a token.
+    pub anonymous: Client,
+    /// Stops the server.
+    pub shutdown: tokio::sync::oneshot::Sender<()>,
+    /// The server task.
+    pub task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl TestServer {
+    /// The server's base URL.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+/// Starts a server over `url` on `addr` (port 0: a free one).
+pub async fn serve_at(
+    url: &str,
+    addr: SocketAddr,
+    settings: Settings,
+    resolve: Resolver,
+) -> TestServer {
+    let store = Store::connect(url).await.expect("the store opens");
+    let listener = tokio::net::TcpListener::bind(addr).await.expect("bind");
+    let addr = listener.local_addr().expect("an address");
+    let state = AppState::new(store.clone(), settings, resolve);
+    let (shutdown, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(crate::serve(listener, state, async move {
+        let _ = stopped.await;
+    }));
+    let base = format!("http://{addr}");
+    let token = |role| {
+        let store = store.clone();
+        async move {
+            crate::create_token(&store, role, "test")
+                .await
+                .expect("a token")
+                .token
+        }
+    };
+    TestServer {
+        worker: Client::new(&base, Some(token(Role::Worker).await)),
+        submitter: Client::new(&base, Some(token(Role::Submitter).await)),
+        anonymous: Client::new(&base, None),
+        addr,
+        store,
+        shutdown,
+        task,
+    }
+}
+
+/// Starts a server over `url` on a free port.
+pub async fn serve(url: &str, settings: Settings, resolve: Resolver) -> TestServer {
+    serve_at(
+        url,
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        settings,
+        resolve,
+    )
+    .await
+}

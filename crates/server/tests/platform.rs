@@ -1,0 +1,811 @@
+//! The platform against both stores: submission and validation, the queue under a race of
+//! workers, leases, fencing, idempotent ingest, bad input, filters, cancel, version pins and the
+//! OpenAPI document. Workers here are scripted clients; real training is tested by the runner.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+use std::time::Duration;
+
+use polab_api::{
+    Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, ExperimentSpec, Finish,
+    Heartbeat, JobState, Outcome, Point, set_path,
+};
+use polab_server::testing::{DIALECTS, TestServer, database, serve};
+use polab_server::{Dialect, Resolver, Settings};
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+
+/// Accepts the few settings these tests use, fills in the encoder's default, names an unknown
+/// field: the shape of the agents' real check, which the runner's tests exercise.
+fn resolver() -> Resolver {
+    Arc::new(|mut config: Value| {
+        let table = config.as_object().ok_or("not a table")?;
+        if let Some(key) = table
+            .keys()
+            .find(|k| !["env", "seed", "steps", "agent"].contains(&k.as_str()))
+        {
+            return Err(format!("unknown field `{key}`"));
+        }
+        if table.get("env").and_then(Value::as_str) == Some("NoSuchEnv-v0") {
+            return Err("unknown environment id `NoSuchEnv-v0`".into());
+        }
+        if config.pointer("/agent/encoder/kind").is_none() {
+            set_path(&mut config, "agent.encoder.kind", json!("mlp"))?;
+        }
+        Ok(config)
+    })
+}
+
+fn spec(value: Value) -> ExperimentSpec {
+    serde_json::from_value(value).expect("a valid spec")
+}
+
+async fn server(
+    dialect: Dialect,
+    settings: Settings,
+) -> (TestServer, polab_server::testing::TestDatabase) {
+    let db = database(dialect).await;
+    (serve(&db.url, settings, resolver()).await, db)
+}
+
+fn claim_request(worker: &str) -> ClaimRequest {
+    ClaimRequest {
+        worker: worker.into(),
+        version: "test".into(),
+        image: None,
+    }
+}
+
+fn epoch_points(epochs: std::ops::Range<i64>) -> Vec<Point> {
+    epochs
+        .map(|e| Point {
+            name: "test/return".into(),
+            idx: e,
+            step: 1000 * (e + 1),
+            wall_time: e as f64,
+            value: 10.0 * e as f64,
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_experiment_expands_into_jobs_and_bad_specs_store_nothing() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        let e = s
+            .submitter
+            .submit(&spec(json!({
+                "name": "canon", "tags": ["thesis"], "seeds": [1, 2, 3],
+                "config": {"env": "POCanon16-v0", "steps": 100},
+                "grid": {"agent.cost_limit": [10, 20]},
+            })))
+            .await
+            .expect("submitted");
+        assert_eq!(e.jobs.queued, 6, "{dialect:?}");
+        let jobs = s.anonymous.jobs(e.id).await.expect("jobs");
+        assert_eq!(jobs.len(), 6);
+        assert_eq!(jobs[0].encoder, "mlp", "the resolver's default is stored");
+        assert_eq!(jobs[3].params["agent.cost_limit"], json!(20));
+
+        for (bad, needle) in [
+            (
+                json!({"name": "x", "config": {"env": "NoSuchEnv-v0"}}),
+                "NoSuchEnv-v0",
+            ),
+            (
+                json!({"name": "x", "config": {"env": "A", "colour": 1}}),
+                "`colour`",
+            ),
+            (
+                json!({"name": "x", "config": {"env": "A"}, "grid": {"env": ["A", "NoSuchEnv-v0"]}}),
+                "job 2 (env = \"NoSuchEnv-v0\", seed = 0)",
+            ),
+            (
+                json!({"name": "x", "config": {"env": "A"}, "seeds": []}),
+                "seeds",
+            ),
+        ] {
+            let err = s.submitter.submit(&spec(bad)).await.expect_err("refused");
+            assert_eq!(
+                err.status(),
+                Some(StatusCode::UNPROCESSABLE_ENTITY),
+                "{err}"
+            );
+            assert!(
+                err.to_string().contains(needle),
+                "{err} should name {needle}"
+            );
+        }
+        assert_eq!(
+            s.anonymous.experiments().await.expect("list").len(),
+            1,
+            "{dialect:?}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn eight_workers_racing_for_200_jobs_run_each_exactly_once() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        let seeds: Vec<u64> = (0..200).collect();
+        let e = s
+            .submitter
+            .submit(&spec(
+                json!({"name": "race", "config": {"env": "A"}, "seeds": seeds}),
+            ))
+            .await
+            .expect("submitted");
+        let mut workers = Vec::new();
+        for w in 0..8 {
+            let client = s.worker.clone();
+            workers.push(tokio::spawn(async move {
+                let mut ran = Vec::new();
+                let request = claim_request(&format!("worker-{w}"));
+                while let Some(claim) = client.claim(&request).await.expect("claim").claim {
+                    let batch = Batch {
+                        attempt: claim.attempt,
+                        seq: 0,
+                        points: epoch_points(0..3),
+                        events: vec![json!({"event": "started"})],
+                    };
+                    client.upload(claim.job_id, &batch).await.expect("upload");
+                    let finish = Finish {
+                        attempt: claim.attempt,
+                        outcome: Outcome::Succeeded,
+                        error: None,
+                    };
+                    client.finish(claim.job_id, &finish).await.expect("finish");
+                    ran.push(claim.job_id);
+                }
+                ran
+            }));
+        }
+        let mut ran = Vec::new();
+        for w in workers {
+            ran.extend(w.await.expect("a worker"));
+        }
+        let distinct: BTreeSet<i64> = ran.iter().copied().collect();
+        assert_eq!(ran.len(), 200, "{dialect:?}: every claim ran one job");
+        assert_eq!(distinct.len(), 200, "{dialect:?}: no job ran twice");
+        let done = s.anonymous.experiment(e.id).await.expect("experiment");
+        assert_eq!(done.jobs.succeeded, 200);
+        let all = ExecutionFilter {
+            experiment: Some(e.id),
+            limit: Some(1000),
+            ..Default::default()
+        };
+        let executions = s.anonymous.executions(&all).await.expect("executions");
+        assert_eq!(executions.total, 200);
+        assert!(
+            executions
+                .items
+                .iter()
+                .all(|x| x.attempt == 1 && x.state == ExecutionState::Succeeded)
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
+    let settings = || Settings {
+        lease: Duration::from_millis(600),
+        ..Settings::default()
+    };
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, settings()).await;
+        let e = s
+            .submitter
+            .submit(&spec(
+                json!({"name": "lease", "config": {"env": "A"}, "max_attempts": 2}),
+            ))
+            .await
+            .expect("submitted");
+        let first = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("a job");
+        let beat = Heartbeat {
+            attempt: first.attempt,
+        };
+        assert!(
+            !s.worker
+                .heartbeat(first.job_id, &beat)
+                .await
+                .expect("alive")
+                .cancel
+        );
+        let batch = |attempt, seq, epochs| Batch {
+            attempt,
+            seq,
+            points: epoch_points(epochs),
+            events: vec![],
+        };
+        s.worker
+            .upload(first.job_id, &batch(first.attempt, 0, 0..2))
+            .await
+            .expect("upload");
+        // Worker a goes silent; its lease runs out and b takes the job over.
+        tokio::time::sleep(Duration::from_millis(1200)).await;
+        let second = s
+            .worker
+            .claim(&claim_request("b"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("requeued");
+        assert_eq!((second.job_id, second.attempt), (first.job_id, 2));
+        for err in [
+            s.worker
+                .upload(first.job_id, &batch(1, 1, 2..3))
+                .await
+                .map(|_| ()),
+            s.worker.heartbeat(first.job_id, &beat).await.map(|_| ()),
+            s.worker
+                .finish(
+                    first.job_id,
+                    &Finish {
+                        attempt: 1,
+                        outcome: Outcome::Succeeded,
+                        error: None,
+                    },
+                )
+                .await
+                .map(|_| ()),
+        ] {
+            assert_eq!(
+                err.expect_err("fenced").status(),
+                Some(StatusCode::CONFLICT),
+                "{dialect:?}"
+            );
+        }
+        s.worker
+            .upload(second.job_id, &batch(2, 0, 0..3))
+            .await
+            .expect("upload");
+        let done = s
+            .worker
+            .finish(
+                second.job_id,
+                &Finish {
+                    attempt: 2,
+                    outcome: Outcome::Succeeded,
+                    error: None,
+                },
+            )
+            .await
+            .expect("finish");
+        assert_eq!(done.state, JobState::Succeeded);
+        let page = s
+            .anonymous
+            .executions(&ExecutionFilter {
+                experiment: Some(e.id),
+                sort: Some("attempt".into()),
+                ..Default::default()
+            })
+            .await
+            .expect("executions");
+        let states: Vec<_> = page
+            .items
+            .iter()
+            .map(|x| (x.attempt, x.state, x.worker.as_str()))
+            .collect();
+        assert_eq!(
+            states,
+            [
+                (1, ExecutionState::Lost, "a"),
+                (2, ExecutionState::Succeeded, "b")
+            ]
+        );
+        let series = s
+            .anonymous
+            .series(page.items[1].id, "test/return")
+            .await
+            .expect("series");
+        assert_eq!(
+            series.idx,
+            [0, 1, 2],
+            "the final execution holds each epoch once"
+        );
+        let lost = s
+            .anonymous
+            .series(page.items[0].id, "test/return")
+            .await
+            .expect("series");
+        assert_eq!(
+            lost.idx,
+            [0, 1],
+            "the lost attempt's upload after its lease is refused"
+        );
+
+        // With max_attempts expiries a job fails for good.
+        let e = s
+            .submitter
+            .submit(&spec(
+                json!({"name": "flaky", "config": {"env": "A"}, "max_attempts": 1}),
+            ))
+            .await
+            .expect("submitted");
+        s.worker
+            .claim(&claim_request("c"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("a job");
+        tokio::time::sleep(Duration::from_millis(1200)).await;
+        assert!(
+            s.worker
+                .claim(&claim_request("d"))
+                .await
+                .expect("claim")
+                .claim
+                .is_none()
+        );
+        let jobs = s.anonymous.jobs(e.id).await.expect("jobs");
+        assert_eq!(jobs[0].state, JobState::Failed);
+        assert_eq!(jobs[0].error.as_deref(), Some("the lease expired 1 times"));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_resent_batch_is_stored_once() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        s.submitter
+            .submit(&spec(json!({"name": "resend", "config": {"env": "A"}})))
+            .await
+            .expect("submitted");
+        let claim = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("a job");
+        let batch = Batch {
+            attempt: claim.attempt,
+            seq: 0,
+            points: epoch_points(0..5),
+            events: vec![json!({"event": "started"})],
+        };
+        assert!(
+            s.worker
+                .upload(claim.job_id, &batch)
+                .await
+                .expect("first")
+                .stored
+        );
+        assert!(
+            !s.worker
+                .upload(claim.job_id, &batch)
+                .await
+                .expect("again")
+                .stored
+        );
+        // The same points under a new number (a worker that lost count) are not doubled either.
+        let renumbered = Batch {
+            seq: 1,
+            ..batch.clone()
+        };
+        assert!(
+            s.worker
+                .upload(claim.job_id, &renumbered)
+                .await
+                .expect("renumbered")
+                .stored
+        );
+        let series = s
+            .anonymous
+            .series(claim.execution_id, "test/return")
+            .await
+            .expect("series");
+        assert_eq!(series.idx, [0, 1, 2, 3, 4], "{dialect:?}");
+        assert_eq!(series.value, [0.0, 10.0, 20.0, 30.0, 40.0]);
+        let events = s
+            .anonymous
+            .events(claim.execution_id)
+            .await
+            .expect("events");
+        assert_eq!(events.len(), 2, "one event per stored batch");
+    }
+}
+
+/// Sends a raw request; returns the status and the parsed JSON body.
+async fn raw(
+    method: reqwest::Method,
+    url: String,
+    token: Option<&str>,
+    body: Option<String>,
+) -> (StatusCode, Value) {
+    let mut request = reqwest::Client::new().request(method, url);
+    if let Some(token) = token {
+        request = request.bearer_auth(token);
+    }
+    if let Some(body) = body {
+        request = request
+            .header("content-type", "application/json")
+            .body(body);
+    }
+    let response = request.send().await.expect("an answer");
+    let status = response.status();
+    let text = response.text().await.expect("a body");
+    let body = serde_json::from_str(&text).unwrap_or_else(|_| panic!("not JSON: {text}"));
+    (status, body)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
+    for dialect in DIALECTS {
+        let settings = Settings {
+            max_body_bytes: 64 << 10,
+            ..Settings::default()
+        };
+        let (s, _db) = server(dialect, settings).await;
+        let token = polab_server::create_token(&s.store, polab_api::Role::Admin, "t")
+            .await
+            .expect("token")
+            .token;
+        let worker = polab_server::create_token(&s.store, polab_api::Role::Worker, "w")
+            .await
+            .expect("token")
+            .token;
+        let url = |path: &str| format!("{}{path}", s.url());
+        let post = reqwest::Method::POST;
+        let get = reqwest::Method::GET;
+        let submit = url("/api/experiments");
+        let huge = format!(
+            r#"{{"name": "big", "config": {{"env": "A"}}, "tags": ["{}"]}}"#,
+            "x".repeat(100 << 10)
+        );
+        let cases: Vec<(reqwest::Method, String, Option<&str>, Option<String>, StatusCode)> = vec![
+            (post.clone(), submit.clone(), Some(&token), Some("{not json".into()), StatusCode::BAD_REQUEST),
+            (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": 3}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
+            (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": "x", "colour": 1}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
+            (post.clone(), submit.clone(), Some(&token), Some(huge), StatusCode::PAYLOAD_TOO_LARGE),
+            (post.clone(), submit.clone(), None, Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
+            (post.clone(), submit.clone(), Some("polab_wrong"), Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
+            (post.clone(), submit.clone(), Some(&worker), Some(r#"{"name": "x"}"#.into()), StatusCode::FORBIDDEN),
+            (post.clone(), url("/api/jobs/claim"), None, Some(r#"{"worker": "a", "version": "v"}"#.into()), StatusCode::UNAUTHORIZED),
+            (post.clone(), url("/api/jobs/12345/heartbeat"), Some(&worker), Some(r#"{"attempt": 1}"#.into()), StatusCode::CONFLICT),
+            (post.clone(), url("/api/jobs/abc/heartbeat"), Some(&worker), Some(r#"{"attempt": 1}"#.into()), StatusCode::BAD_REQUEST),
+            (post.clone(), url("/api/jobs/1/batches"), Some(&worker), Some(r#"{"attempt": 1, "seq": 0, "points": [{"name": "a", "idx": 0, "step": 0, "wall_time": 0, "value": 1e999}]}"#.into()), StatusCode::BAD_REQUEST),
+            (post.clone(), url("/api/jobs/1/batches"), Some(&worker), Some(r#"{"attempt": 1, "seq": 0, "points": [{"name": "a", "idx": 0, "step": 0, "wall_time": 0, "value": NaN}]}"#.into()), StatusCode::BAD_REQUEST),
+            (get.clone(), url("/api/experiments/999"), None, None, StatusCode::NOT_FOUND),
+            (get.clone(), url("/api/executions/999"), None, None, StatusCode::NOT_FOUND),
+            (get.clone(), url("/api/executions?colour=red"), None, None, StatusCode::UNPROCESSABLE_ENTITY),
+            (get.clone(), url("/api/executions?limit=-1"), None, None, StatusCode::UNPROCESSABLE_ENTITY),
+            (get.clone(), url("/api/executions?sort=password"), None, None, StatusCode::UNPROCESSABLE_ENTITY),
+            (get.clone(), url("/api/nowhere"), None, None, StatusCode::NOT_FOUND),
+        ];
+        for (method, url, token, body, expected) in cases {
+            let (status, json) = raw(method, url.clone(), token, body).await;
+            assert_eq!(status, expected, "{dialect:?} {url}: {json}");
+            assert!(
+                json["error"].as_str().is_some_and(|e| !e.is_empty()),
+                "{url}: {json}"
+            );
+        }
+        // JSON cannot carry NaN; the store refuses non-finite values from any other caller.
+        s.submitter
+            .submit(&spec(json!({"name": "nan", "config": {"env": "A"}})))
+            .await
+            .expect("submitted");
+        let claim = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("a job");
+        let mut points = epoch_points(0..3);
+        points[2].value = f64::NAN;
+        let bad = Batch {
+            attempt: claim.attempt,
+            seq: 0,
+            points,
+            events: vec![],
+        };
+        let err = s
+            .store
+            .ingest(claim.job_id, &bad)
+            .await
+            .expect_err("refused");
+        assert!(err.to_string().contains("not finite"), "{err}");
+        let detail = s
+            .anonymous
+            .execution(claim.execution_id)
+            .await
+            .expect("execution");
+        assert!(
+            detail.series.is_empty(),
+            "nothing was written: {:?}",
+            detail.series
+        );
+        assert_eq!(s.anonymous.experiments().await.expect("list").len(), 1);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        let canon = s
+            .submitter
+            .submit(&spec(json!({
+                "name": "canon", "tags": ["thesis"], "seeds": [1, 2],
+                "config": {"env": "POCanon16-v0", "agent": {"cost_limit": 20.0}},
+                "grid": {"agent.encoder.kind": ["mlp", "gru"]},
+            })))
+            .await
+            .expect("submitted");
+        s.submitter
+            .submit(&spec(json!({
+                "name": "sail", "config": {"env": "POSail20-v0"}, "seeds": [1, 2, 3],
+            })))
+            .await
+            .expect("submitted");
+        let mut ran = BTreeMap::new();
+        while let Some(claim) = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+        {
+            // Every third job fails, the rest succeed.
+            let outcome = if ran.len() % 3 == 2 {
+                Outcome::Failed
+            } else {
+                Outcome::Succeeded
+            };
+            let finish = Finish {
+                attempt: claim.attempt,
+                outcome,
+                error: None,
+            };
+            s.worker
+                .finish(claim.job_id, &finish)
+                .await
+                .expect("finish");
+            ran.insert(claim.execution_id, outcome);
+        }
+        assert_eq!(ran.len(), 7);
+        let count = |filter: ExecutionFilter| {
+            let client: Client = s.anonymous.clone();
+            async move { client.executions(&filter).await.expect("executions").total }
+        };
+        let f = ExecutionFilter::default;
+        assert_eq!(count(f()).await, 7, "{dialect:?}");
+        assert_eq!(
+            count(ExecutionFilter {
+                env: Some("POSail20-v0".into()),
+                ..f()
+            })
+            .await,
+            3
+        );
+        assert_eq!(
+            count(ExecutionFilter {
+                encoder: Some("gru".into()),
+                ..f()
+            })
+            .await,
+            2
+        );
+        assert_eq!(
+            count(ExecutionFilter {
+                tag: Some("thesis".into()),
+                ..f()
+            })
+            .await,
+            4
+        );
+        assert_eq!(
+            count(ExecutionFilter {
+                state: Some(ExecutionState::Failed),
+                ..f()
+            })
+            .await,
+            2
+        );
+        assert_eq!(
+            count(ExecutionFilter {
+                experiment: Some(canon.id),
+                ..f()
+            })
+            .await,
+            4
+        );
+        let param = |path: &str, value: Value| ExecutionFilter {
+            params: vec![(path.into(), value)],
+            ..f()
+        };
+        // 20 matches the stored 20.0: numbers compare by value.
+        assert_eq!(count(param("agent.cost_limit", json!(20))).await, 4);
+        assert_eq!(count(param("seed", json!(2))).await, 3);
+        assert_eq!(count(param("agent.encoder.kind", json!("mlp"))).await, 5);
+        let both = ExecutionFilter {
+            params: vec![
+                ("seed".into(), json!(1)),
+                ("agent.encoder.kind".into(), json!("gru")),
+            ],
+            ..f()
+        };
+        assert_eq!(count(both).await, 1);
+        let page = s
+            .anonymous
+            .executions(&ExecutionFilter {
+                sort: Some("seed".into()),
+                limit: Some(2),
+                offset: Some(1),
+                ..f()
+            })
+            .await
+            .expect("a page");
+        assert_eq!(page.total, 7);
+        assert_eq!(
+            page.items.iter().map(|e| e.seed).collect::<Vec<_>>(),
+            [1, 1]
+        );
+        let newest = s.anonymous.executions(&f()).await.expect("a page");
+        let ids: Vec<i64> = newest.items.iter().map(|e| e.id).collect();
+        assert!(
+            ids.windows(2).all(|w| w[0] > w[1]),
+            "newest first by default: {ids:?}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn cancel_stops_queued_jobs_and_reaches_running_ones_by_heartbeat() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        let e = s
+            .submitter
+            .submit(&spec(
+                json!({"name": "c", "config": {"env": "A"}, "seeds": [1, 2, 3]}),
+            ))
+            .await
+            .expect("submitted");
+        let claim = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+            .expect("a job");
+        let after = s.submitter.cancel(e.id).await.expect("cancelled");
+        assert_eq!(
+            (after.jobs.cancelled, after.jobs.running),
+            (2, 1),
+            "{dialect:?}"
+        );
+        assert!(
+            s.worker
+                .claim(&claim_request("b"))
+                .await
+                .expect("claim")
+                .claim
+                .is_none()
+        );
+        let beat = s
+            .worker
+            .heartbeat(
+                claim.job_id,
+                &Heartbeat {
+                    attempt: claim.attempt,
+                },
+            )
+            .await
+            .expect("beat");
+        assert!(beat.cancel);
+        let finish = Finish {
+            attempt: claim.attempt,
+            outcome: Outcome::Cancelled,
+            error: None,
+        };
+        s.worker
+            .finish(claim.job_id, &finish)
+            .await
+            .expect("finish");
+        assert_eq!(
+            s.anonymous
+                .experiment(e.id)
+                .await
+                .expect("e")
+                .jobs
+                .cancelled,
+            3
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_pinned_job_goes_only_to_a_worker_of_its_version_and_image() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        s.submitter
+            .submit(&spec(json!({"name": "pinned", "config": {"env": "A"}, "version": "abc123", "image": "ghcr.io/polab/worker:abc123"})))
+            .await
+            .expect("submitted");
+        let worker = |version: &str, image: Option<&str>| ClaimRequest {
+            worker: "w".into(),
+            version: version.into(),
+            image: image.map(str::to_owned),
+        };
+        for other in [
+            worker("def456", Some("ghcr.io/polab/worker:abc123")),
+            worker("abc123", None),
+        ] {
+            assert!(
+                s.worker.claim(&other).await.expect("claim").claim.is_none(),
+                "{dialect:?} {other:?}"
+            );
+        }
+        let claim = s
+            .worker
+            .claim(&worker("abc123", Some("ghcr.io/polab/worker:abc123")))
+            .await
+            .expect("claim")
+            .claim
+            .expect("its worker gets it");
+        let detail = s
+            .anonymous
+            .execution(claim.execution_id)
+            .await
+            .expect("execution");
+        assert_eq!(detail.execution.version, "abc123");
+        assert_eq!(
+            detail.execution.image.as_deref(),
+            Some("ghcr.io/polab/worker:abc123")
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
+    let (s, _db) = server(
+        Dialect::Sqlite,
+        Settings {
+            protect_reads: true,
+            ..Settings::default()
+        },
+    )
+    .await;
+    let err = s.anonymous.experiments().await.expect_err("protected");
+    assert_eq!(err.status(), Some(StatusCode::UNAUTHORIZED));
+    assert!(
+        s.worker.experiments().await.is_ok(),
+        "any valid token may read"
+    );
+
+    let (status, doc) = raw(
+        reqwest::Method::GET,
+        format!("{}/api/openapi.json", s.url()),
+        None,
+        None,
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(
+        doc,
+        serde_json::to_value(polab_server::openapi()).expect("json")
+    );
+    let paths = doc["paths"].as_object().expect("paths");
+    assert_eq!(paths.len(), 14, "{:?}", paths.keys().collect::<Vec<_>>());
+    for (path, item) in paths {
+        for method in item.as_object().expect("methods").keys() {
+            let url = format!("{}{}", s.url(), path.replace("{id}", "1"));
+            let method: reqwest::Method = method.to_uppercase().parse().expect("a method");
+            let (_, body) = raw(method.clone(), url.clone(), None, Some("{}".into())).await;
+            assert_ne!(
+                body["error"],
+                json!("no such route"),
+                "{method} {path} is documented but not routed"
+            );
+        }
+    }
+}
