@@ -18,4 +18,4 @@ pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
 pub use events::{Event, FileSink, Sink, VecSink};
 pub use replay::{Batch, ReplayBuffer};
 pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateError, UpdateStats};
-pub use train::{PretrainPolicy, TrainConfig, TrainError, Trainer};
+pub use train::{PretrainPolicy, RunEnd, TrainConfig, TrainError, Trainer};

@@ -3,6 +3,8 @@
 //! deterministic evaluation after each epoch and at the end, checkpoints, and an event stream.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::prelude::Device;
@@ -89,6 +91,14 @@ impl TrainConfig {
             self.env, self.agent.encoder.kind, self.seed
         )
         .to_lowercase()
+    }
+
+    /// Checks every setting and that the environment id and its parameters exist in
+    /// `registry`, without building anything: what a server asks before it queues a job.
+    pub fn check(&self, registry: &Registry) -> Result<(), TrainError> {
+        self.validate().map_err(TrainError::Config)?;
+        registry.spec(&self.env)?.with_overrides(&self.env_params)?;
+        Ok(())
     }
 
     fn validate(&self) -> Result<(), String> {
@@ -178,6 +188,16 @@ pub struct Trainer {
     heuristic: Option<Box<dyn Controller>>,
     progress: Progress,
     dir: Option<PathBuf>,
+    stop: Arc<AtomicBool>,
+}
+
+/// How [`Trainer::run`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Trained every step and evaluated the final policy.
+    Finished,
+    /// Stopped early through [`Trainer::stop_handle`], after a checkpoint (with a directory).
+    Stopped,
 }
 
 impl Trainer {
@@ -237,6 +257,7 @@ impl Trainer {
             sac,
             heuristic,
             dir: dir.map(Path::to_path_buf),
+            stop: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -275,6 +296,22 @@ impl Trainer {
     /// Environment steps taken.
     pub fn step(&self) -> u64 {
         self.progress.step
+    }
+
+    /// A flag that, once set (from any thread), makes [`Trainer::run`] checkpoint at the next
+    /// step and return [`RunEnd::Stopped`]: how a worker hands a job back when told to stop.
+    pub fn stop_handle(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
+    }
+
+    fn checkpoint(&mut self, sink: &mut dyn Sink) -> Result<(), TrainError> {
+        if let Some(dir) = &self.dir {
+            checkpoint::save(dir, &self.config, &self.sac, &self.replay, &self.progress)?;
+            sink.emit(&Event::Checkpoint {
+                step: self.progress.step,
+            })?;
+        }
+        Ok(())
     }
 
     fn start_episode(&mut self) -> Result<(), TrainError> {
@@ -319,7 +356,7 @@ impl Trainer {
 
     /// Runs to the configured number of steps, emitting events to `sink`, then evaluates the
     /// final policy. A run resumed at its end only evaluates.
-    pub fn run(&mut self, sink: &mut dyn Sink) -> Result<(), TrainError> {
+    pub fn run(&mut self, sink: &mut dyn Sink) -> Result<RunEnd, TrainError> {
         let started = Instant::now();
         let wall_before = self.progress.wall_time;
         let wall = |started: &Instant| wall_before + started.elapsed().as_secs_f64();
@@ -335,6 +372,11 @@ impl Trainer {
         let dim = self.env.action_space().dim();
         let mut action = vec![0.0; dim];
         while self.progress.step < self.config.steps {
+            if self.stop.load(Ordering::Relaxed) {
+                self.progress.wall_time = wall(&started);
+                self.checkpoint(sink)?;
+                return Ok(RunEnd::Stopped);
+            }
             let pretraining = self.progress.step < self.config.pretrain_steps;
             if pretraining {
                 match &mut self.heuristic {
@@ -400,12 +442,7 @@ impl Trainer {
                     self.epoch_end(wall(&started), epoch_clock.elapsed().as_secs_f64(), sink)?;
                 sink.emit(&Event::Epoch(epoch))?;
                 self.progress.wall_time = wall(&started);
-                if let Some(dir) = &self.dir {
-                    checkpoint::save(dir, &self.config, &self.sac, &self.replay, &self.progress)?;
-                    sink.emit(&Event::Checkpoint {
-                        step: self.progress.step,
-                    })?;
-                }
+                self.checkpoint(sink)?;
                 epoch_clock = Instant::now();
             }
         }
@@ -418,7 +455,7 @@ impl Trainer {
             cumulative_cost: self.progress.cumulative_cost,
             wall_time: wall(&started),
         })?;
-        Ok(())
+        Ok(RunEnd::Finished)
     }
 
     fn epoch(&self) -> u64 {

@@ -2,7 +2,10 @@
 //! the safety dual, and divergence handling.
 
 use polab_agents::events::{Event, Phase};
-use polab_agents::{Backend, EncoderKind, TrainConfig, TrainError, Trainer, VecSink};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use polab_agents::{Backend, EncoderKind, RunEnd, Sink, TrainConfig, TrainError, Trainer, VecSink};
 use polab_envs::{
     BoxSpace, Controller, Env, EnvSpec, Kind, Model, NativeEnv, Outcome, Params, Registry, Window,
 };
@@ -108,6 +111,57 @@ fn a_resumed_run_continues_exactly_as_if_it_had_never_stopped() {
         .rposition(|e| matches!(e, Event::Epoch(_)))
         .expect("epochs");
     let mut joined = results(&sink.0[..=last_epoch]);
+    joined.extend(results(&rest.0));
+    assert_eq!(joined, straight);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+/// Keeps the events and raises the stop flag at the first training episode's end.
+struct StopAtFirstEpisode {
+    stop: Arc<AtomicBool>,
+    events: Vec<Event>,
+}
+
+impl Sink for StopAtFirstEpisode {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+        if matches!(event, Event::Episode(e) if e.phase == Phase::Train) {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+        self.events.push(event.clone());
+        Ok(())
+    }
+}
+
+#[test]
+fn a_run_stopped_mid_epoch_checkpoints_and_resumes_exactly() {
+    let registry = Registry::standard();
+    let device = Backend::Cpu.device().expect("cpu");
+    let config = tiny("POCanon16-v0", EncoderKind::Mlp);
+    let straight = results(&run(config.clone(), &registry));
+
+    let dir = std::env::temp_dir().join(format!("polab-stop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let mut first = Trainer::new(config, &registry, &device, Some(&dir)).expect("trainer");
+    let mut sink = StopAtFirstEpisode {
+        stop: first.stop_handle(),
+        events: Vec::new(),
+    };
+    assert_eq!(first.run(&mut sink).expect("stops"), RunEnd::Stopped);
+    assert_eq!(
+        first.step(),
+        30,
+        "stopped after the first 30-step episode, inside epoch 0"
+    );
+    assert!(matches!(
+        sink.events.last(),
+        Some(Event::Checkpoint { step: 30 })
+    ));
+    drop(first);
+    let mut resumed = Trainer::resume(&dir, &registry, &device).expect("resume");
+    let mut rest = VecSink::default();
+    assert_eq!(resumed.run(&mut rest).expect("the rest"), RunEnd::Finished);
+    let mut joined = results(&sink.events);
     joined.extend(results(&rest.0));
     assert_eq!(joined, straight);
     std::fs::remove_dir_all(&dir).expect("cleanup");

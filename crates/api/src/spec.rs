@@ -185,7 +185,9 @@ mod tests {
         );
         assert!(err(json!({"seed": [1]}), vec![1]).contains("seeds"));
         assert!(err(json!({"agent.gamma.x": [1]}), vec![1]).contains("not a table"));
-        assert!(err(json!({"a": [0; 400], "b": [0; 400]}), vec![1]).contains("more than"));
+        let wide = Value::Array(vec![json!(0); 400]);
+        let huge = json!({"a": wide.clone(), "b": wide});
+        assert!(err(huge, vec![1]).contains("more than"));
     }
 
     #[test]

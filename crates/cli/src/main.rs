@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod envs;
+mod platform;
 mod train;
 
 /// Safe reinforcement learning in long-horizon, partially observable environments.
@@ -29,6 +30,20 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Train one agent (safety-aware SAC) and write its metrics and checkpoints.
     Train(Box<train::TrainArgs>),
+    /// A server, two workers and a small experiment queue in one process: the platform at a
+    /// glance.
+    Demo(platform::DemoArgs),
+    /// Run the experiment server (REST API, store, queue).
+    Serve(platform::ServeArgs),
+    /// Manage API tokens.
+    #[command(subcommand)]
+    Token(platform::TokenCommand),
+    /// Submit an experiment (a TOML file) to a server.
+    Submit(platform::SubmitArgs),
+    /// Show an experiment's job counts by state.
+    Status(platform::StatusArgs),
+    /// Work a server's queue: claim jobs, train them, stream their metrics.
+    Work(Box<platform::WorkArgs>),
 }
 
 fn main() -> ExitCode {
@@ -46,5 +61,11 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Envs(command) => envs::run(command),
         Command::Train(args) => train::run(*args),
         Command::Bench(command) => bench::run(command),
+        Command::Demo(args) => platform::demo(args),
+        Command::Serve(args) => platform::serve(args),
+        Command::Token(command) => platform::token(command),
+        Command::Submit(args) => platform::submit(args),
+        Command::Status(args) => platform::status(args),
+        Command::Work(args) => platform::work(*args),
     }
 }

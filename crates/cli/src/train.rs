@@ -45,10 +45,20 @@ pub struct TrainArgs {
     print_config: bool,
 }
 
+/// The compute backend, as a command-line choice.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum BackendArg {
+pub(crate) enum BackendArg {
     Cpu,
     Gpu,
+}
+
+impl From<BackendArg> for Backend {
+    fn from(arg: BackendArg) -> Self {
+        match arg {
+            BackendArg::Cpu => Backend::Cpu,
+            BackendArg::Gpu => Backend::Gpu,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -92,10 +102,7 @@ fn resolve(args: &TrainArgs) -> anyhow::Result<TrainConfig> {
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let registry = Registry::standard();
-    let backend = match args.backend {
-        BackendArg::Cpu => Backend::Cpu,
-        BackendArg::Gpu => Backend::Gpu,
-    };
+    let backend = Backend::from(args.backend);
     let device = backend.device().map_err(anyhow::Error::msg)?;
     let (mut trainer, dir) = match &args.resume {
         Some(dir) => {
@@ -139,7 +146,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let mut sinks = polab_agents::events::Tee(vec![&mut files, &mut terminal]);
     let result = trainer.run(&mut sinks);
     terminal.bar.finish_and_clear();
-    result.with_context(|| {
+    result.map(|_| ()).with_context(|| {
         format!(
             "training stopped; the last checkpoint in {} is kept",
             dir.display()
