@@ -45,6 +45,11 @@ impl Spread {
     }
 }
 
+/// Reads back a figure that may be NaN: JSON has no NaN, so serde_json writes it as `null`.
+fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Option::<f64>::deserialize(d).map(|v| v.unwrap_or(f64::NAN))
+}
+
 /// One finished episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -76,8 +81,10 @@ pub struct EpochRecord {
     /// Environment steps per second over this epoch.
     pub steps_per_second: f64,
     /// Mean return of the training episodes that ended in this epoch (NaN if none did).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub train_return: f64,
     /// Mean cost of those episodes (NaN if none did).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub train_cost: f64,
     /// Returns of the deterministic evaluation episodes.
     pub test_return: Spread,
@@ -88,14 +95,19 @@ pub struct EpochRecord {
     /// Safety temperature at the epoch's end.
     pub sigma: f64,
     /// Mean critic loss over the epoch's updates.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub q_loss: f64,
     /// Mean cost-critic loss over the epoch's updates.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub cost_q_loss: f64,
     /// Mean actor loss over the epoch's updates.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub actor_loss: f64,
     /// Mean policy entropy estimate over the epoch's updates.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub entropy: f64,
     /// The discounted cost threshold in force at the epoch's end.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub cost_threshold: f64,
     /// The thesis's R: the sum of all training rewards so far.
     pub cumulative_return: f64,
@@ -273,5 +285,42 @@ pub struct Tee<'a>(pub Vec<&'a mut dyn Sink>);
 impl Sink for Tee<'_> {
     fn emit(&mut self, event: &Event) -> std::io::Result<()> {
         self.0.iter_mut().try_for_each(|sink| sink.emit(event))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_epoch_without_episodes_or_updates_reads_back_from_its_json_line() {
+        let spread = Spread::of([1.0, 3.0]);
+        let record = EpochRecord {
+            epoch: 0,
+            step: 500,
+            updates: 0,
+            wall_time: 1.5,
+            steps_per_second: 333.0,
+            train_return: f64::NAN,
+            train_cost: f64::NAN,
+            test_return: spread,
+            test_cost: spread,
+            alpha: 1.0,
+            sigma: 0.0,
+            q_loss: f64::NAN,
+            cost_q_loss: f64::NAN,
+            actor_loss: f64::NAN,
+            entropy: f64::NAN,
+            cost_threshold: f64::NAN,
+            cumulative_return: 2.0,
+            cumulative_cost: 0.0,
+        };
+        let line = serde_json::to_string(&Event::Epoch(record.clone())).expect("json");
+        assert!(line.contains(r#""train_return":null"#), "{line}");
+        let Event::Epoch(back) = serde_json::from_str(&line).expect("reads back") else {
+            panic!("not an epoch: {line}");
+        };
+        assert!(back.train_return.is_nan() && back.q_loss.is_nan());
+        assert_eq!((back.step, back.test_return, back.cumulative_return), (500, spread, 2.0));
     }
 }

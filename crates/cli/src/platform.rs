@@ -124,6 +124,9 @@ pub struct WorkArgs {
     /// Compute backend.
     #[arg(long, value_enum, default_value = "cpu")]
     backend: BackendArg,
+    /// Send metrics at least this often.
+    #[arg(long, default_value_t = 2.0)]
+    flush_seconds: f64,
     /// Exit once the queue is empty.
     #[arg(long)]
     exit_when_idle: bool,
@@ -273,7 +276,11 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     })
 }
 
-fn worker_config(args: &WorkArgs) -> WorkerConfig {
+fn worker_config(args: &WorkArgs) -> anyhow::Result<WorkerConfig> {
+    anyhow::ensure!(
+        args.flush_seconds.is_finite() && args.flush_seconds > 0.0,
+        "--flush-seconds must be positive"
+    );
     let mut config = WorkerConfig::new(&args.server.server, args.server.token.clone());
     config.concurrency = args.concurrency;
     if let Some(dir) = &args.work_dir {
@@ -285,13 +292,14 @@ fn worker_config(args: &WorkArgs) -> WorkerConfig {
     config.image.clone_from(&args.image);
     config.backend = args.backend.into();
     config.exit_when_idle = args.exit_when_idle;
-    config
+    config.flush_every = Duration::from_secs_f64(args.flush_seconds);
+    Ok(config)
 }
 
 /// `polab work`: exits 0 after a stop signal once its jobs are handed back.
 pub fn work(args: WorkArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
-        let config = worker_config(&args);
+        let config = worker_config(&args)?;
         tracing::info!(server = %config.server, version = polab_runner::VERSION, "worker starts");
         let summary = polab_runner::work(config, stop_signal()).await?;
         tracing::info!(?summary, "worker stops");

@@ -460,7 +460,9 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
             r#"{{"name": "big", "config": {{"env": "A"}}, "tags": ["{}"]}}"#,
             "x".repeat(100 << 10)
         );
-        let cases: Vec<(reqwest::Method, String, Option<&str>, Option<String>, StatusCode)> = vec![
+        // Method, URL, token, body, and the status expected.
+        type Case<'a> = (reqwest::Method, String, Option<&'a str>, Option<String>, StatusCode);
+        let cases: Vec<Case> = vec![
             (post.clone(), submit.clone(), Some(&token), Some("{not json".into()), StatusCode::BAD_REQUEST),
             (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": 3}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
             (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": "x", "colour": 1}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),

@@ -1,0 +1,401 @@
+//! The platform end to end with real training: `polab work` processes against a server with the
+//! agents' configuration check, killed, stopped and cut off from a restarting server; and the
+//! demo, the README's main job.
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use polab_api::{Client, ExecutionFilter, ExecutionState, JobState, Role};
+use polab_server::Settings;
+use polab_server::testing::{TestServer, database, serve, serve_at};
+use reqwest::StatusCode;
+use serde_json::Value;
+
+const POLAB: &str = env!("CARGO_BIN_EXE_polab");
+
+/// A small but real job: six epochs of 500 steps, a few seconds of training.
+const TINY: &str = r#"
+name = "tiny"
+tags = ["test"]
+seeds = [3]
+
+[config]
+env = "POCanon16-v0"
+steps = 3000
+epoch_length = 500
+pretrain_steps = 100
+eval_episodes = 2
+final_eval_episodes = 2
+
+[config.agent]
+batch_size = 16
+encoder = { kind = "mlp", hidden = 16, layers = 1 }
+"#;
+
+/// A child process killed when dropped, so that a failing test leaves none behind.
+struct Worker(Child);
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn worker(server: &str, token: &str, dir: &Path, name: &str, exit_when_idle: bool) -> Worker {
+    let mut command = Command::new(POLAB);
+    command
+        .args(["work", "--server", server, "--name", name, "--flush-seconds", "0.1"])
+        .arg("--work-dir")
+        .arg(dir)
+        .env("POLAB_TOKEN", token)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null());
+    if exit_when_idle {
+        command.arg("--exit-when-idle");
+    }
+    Worker(command.spawn().expect("polab work starts"))
+}
+
+fn wait_exit(worker: &mut Worker, limit: Duration) -> std::process::ExitStatus {
+    let started = Instant::now();
+    loop {
+        if let Some(status) = worker.0.try_wait().expect("wait") {
+            return status;
+        }
+        assert!(
+            started.elapsed() < limit,
+            "the worker did not exit within {limit:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+async fn until<F, Fut>(what: &str, limit: Duration, mut check: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let started = Instant::now();
+    while !check().await {
+        assert!(started.elapsed() < limit, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn platform(lease: Duration) -> (TestServer, polab_server::testing::TestDatabase) {
+    let db = database(polab_server::Dialect::Sqlite).await;
+    let settings = Settings {
+        lease,
+        ..Settings::default()
+    };
+    let server = serve(&db.url, settings, Arc::new(polab_runner::resolve_config)).await;
+    (server, db)
+}
+
+async fn worker_token(s: &TestServer) -> String {
+    polab_server::create_token(&s.store, Role::Worker, "test")
+        .await
+        .expect("a token")
+        .token
+}
+
+async fn submit_tiny(s: &TestServer) -> i64 {
+    let spec = toml::from_str(TINY).expect("the spec parses");
+    s.submitter.submit(&spec).await.expect("submitted").id
+}
+
+/// The first execution of the experiment once it has reported an epoch.
+async fn first_epoch(client: &Client, experiment: i64) -> i64 {
+    let started = Instant::now();
+    loop {
+        let page = client
+            .executions(&ExecutionFilter {
+                experiment: Some(experiment),
+                ..Default::default()
+            })
+            .await
+            .expect("executions");
+        if let Some(e) = page.items.last() {
+            let series = client.series(e.id, "test/return").await.expect("series");
+            if !series.idx.is_empty() {
+                return e.id;
+            }
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "no epoch within a minute"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn executions(client: &Client, experiment: i64) -> Vec<polab_api::Execution> {
+    client
+        .executions(&ExecutionFilter {
+            experiment: Some(experiment),
+            sort: Some("attempt".into()),
+            ..Default::default()
+        })
+        .await
+        .expect("executions")
+        .items
+}
+
+/// The finished execution holds every epoch once and the final evaluation.
+async fn assert_complete(client: &Client, execution: i64) {
+    let series = client
+        .series(execution, "test/return")
+        .await
+        .expect("series");
+    assert_eq!(series.idx, [0, 1, 2, 3, 4, 5], "each epoch once");
+    let steps: Vec<i64> = (1..=6).map(|k| 500 * k).collect();
+    assert_eq!(series.step, steps);
+    let last = client
+        .series(execution, "final/test/return")
+        .await
+        .expect("final");
+    assert_eq!(last.step, [3000]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_killed_mid_job_loses_its_lease_and_another_finishes_the_job() {
+    let (s, _db) = platform(Duration::from_millis(1500)).await;
+    let token = worker_token(&s).await;
+    let file = tempfile::NamedTempFile::new().expect("a file");
+    std::fs::write(file.path(), TINY).expect("write");
+    let submitted = Command::new(POLAB)
+        .arg("submit")
+        .arg(file.path())
+        .args(["--server", &s.url()])
+        .env(
+            "POLAB_TOKEN",
+            polab_server::create_token(&s.store, Role::Submitter, "t")
+                .await
+                .expect("t")
+                .token,
+        )
+        .output()
+        .expect("polab submit");
+    let stdout = String::from_utf8_lossy(&submitted.stdout);
+    assert!(
+        submitted.status.success(),
+        "{stdout} {}",
+        String::from_utf8_lossy(&submitted.stderr)
+    );
+    assert!(
+        stdout.contains("experiment 1 `tiny`: 1 jobs queued"),
+        "{stdout}"
+    );
+    let experiment = 1;
+
+    let dirs = tempfile::tempdir().expect("dirs");
+    let mut a = worker(&s.url(), &token, &dirs.path().join("a"), "a", false);
+    first_epoch(&s.anonymous, experiment).await;
+    a.0.kill().expect("SIGKILL");
+    until(
+        "the job to be queued again",
+        Duration::from_secs(30),
+        || async { s.anonymous.jobs(experiment).await.expect("jobs")[0].state == JobState::Queued },
+    )
+    .await;
+    // Another machine (no checkpoint of its own) takes the job over and trains it from scratch.
+    let mut b = worker(&s.url(), &token, &dirs.path().join("b"), "b", true);
+    assert!(wait_exit(&mut b, Duration::from_secs(120)).success());
+
+    let status = Command::new(POLAB)
+        .args(["status", "1", "--server", &s.url()])
+        .output()
+        .expect("polab status");
+    let status = String::from_utf8_lossy(&status.stdout);
+    assert!(status.contains("succeeded 1"), "{status}");
+    let runs = executions(&s.anonymous, experiment).await;
+    let states: Vec<_> = runs
+        .iter()
+        .map(|e| (e.attempt, e.state, e.worker.as_str()))
+        .collect();
+    assert_eq!(
+        states,
+        [
+            (1, ExecutionState::Lost, "a/0"),
+            (2, ExecutionState::Succeeded, "b/0")
+        ]
+    );
+    assert_complete(&s.anonymous, runs[1].id).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_hands_the_job_back_and_it_resumes_from_the_checkpoint() {
+    let (s, _db) = platform(Duration::from_secs(10)).await;
+    let token = worker_token(&s).await;
+    let experiment = submit_tiny(&s).await;
+    let dir = tempfile::tempdir().expect("dir");
+    let mut a = worker(&s.url(), &token, dir.path(), "a", false);
+    first_epoch(&s.anonymous, experiment).await;
+    let stopped = Instant::now();
+    let pid = a.0.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .expect("kill")
+            .success()
+    );
+    assert!(
+        wait_exit(&mut a, Duration::from_secs(20)).success(),
+        "exit 0 after SIGTERM"
+    );
+    let grace = stopped.elapsed();
+    let jobs = s.anonymous.jobs(experiment).await.expect("jobs");
+    assert_eq!(jobs[0].state, JobState::Queued, "handed back, not failed");
+    assert_eq!(
+        executions(&s.anonymous, experiment).await[0].state,
+        ExecutionState::Released
+    );
+
+    // The same machine claims it again and resumes where it stopped.
+    let mut b = worker(&s.url(), &token, dir.path(), "b", true);
+    assert!(wait_exit(&mut b, Duration::from_secs(120)).success());
+    let runs = executions(&s.anonymous, experiment).await;
+    assert_eq!(runs[1].state, ExecutionState::Succeeded);
+    assert_complete(&s.anonymous, runs[1].id).await;
+    let events = s.anonymous.events(runs[1].id).await.expect("events");
+    let resumed_at = events
+        .iter()
+        .filter(|e| e.body["event"] == "started")
+        .filter_map(|e| e.body["step"].as_u64())
+        .max();
+    assert!(
+        resumed_at.is_some_and(|step| step > 0),
+        "resumed, not restarted: {resumed_at:?}"
+    );
+    assert!(grace < Duration::from_secs(20), "{grace:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_ride_out_a_server_restart_and_nothing_is_lost() {
+    let db = database(polab_server::Dialect::Sqlite).await;
+    let settings = || Settings {
+        lease: Duration::from_secs(2),
+        ..Settings::default()
+    };
+    let resolve = || Arc::new(polab_runner::resolve_config);
+    let first = serve(&db.url, settings(), resolve()).await;
+    let (url, addr) = (first.url(), first.addr);
+    let token = worker_token(&first).await;
+    let experiment = submit_tiny(&first).await;
+    let dir = tempfile::tempdir().expect("dir");
+    let mut w = worker(&url, &token, dir.path(), "w", true);
+    first_epoch(&first.anonymous, experiment).await;
+    let _ = first.shutdown.send(());
+    first
+        .task
+        .await
+        .expect("the server task")
+        .expect("a clean stop");
+    // Down for longer than a lease: the worker trains on, buffering its metrics.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let second = serve_at(&db.url, addr, settings(), resolve()).await;
+    assert!(wait_exit(&mut w, Duration::from_secs(120)).success());
+    let runs = executions(&second.anonymous, experiment).await;
+    let states: Vec<_> = runs.iter().map(|e| (e.attempt, e.state)).collect();
+    assert_eq!(
+        states,
+        [(1, ExecutionState::Succeeded)],
+        "the restart cost no attempt"
+    );
+    assert_complete(&second.anonymous, runs[0].id).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_checks_every_job_with_the_agents_configuration() {
+    let (s, _db) = platform(Duration::from_secs(10)).await;
+    for (config, needle) in [
+        (r#"env = "POCanon17-v0""#, "POCanon17-v0"),
+        (
+            r#"env = "POCanon16-v0"
+agent = { encoder = { kind = "transformer" } }"#,
+            "transformer",
+        ),
+        (
+            r#"env = "POCanon16-v0"
+agent = { colour = 1 }"#,
+            "colour",
+        ),
+        (
+            r#"env = "POCanon16-v0"
+steps = -5"#,
+            "-5",
+        ),
+    ] {
+        let spec = toml::from_str(&format!("name = \"bad\"\n[config]\n{config}")).expect("toml");
+        let err = s.submitter.submit(&spec).await.expect_err("refused");
+        assert_eq!(
+            err.status(),
+            Some(StatusCode::UNPROCESSABLE_ENTITY),
+            "{err}"
+        );
+        assert!(
+            err.to_string().contains(needle),
+            "{err} should name {needle}"
+        );
+    }
+    let spec = toml::from_str(TINY).expect("toml");
+    let e = s.submitter.submit(&spec).await.expect("a valid one passes");
+    let job = &s.anonymous.jobs(e.id).await.expect("jobs")[0];
+    let detail: Value = serde_json::to_value(job).expect("json");
+    assert_eq!(detail["encoder"], "mlp");
+    let config = s
+        .store
+        .claim(
+            &polab_api::ClaimRequest {
+                worker: "w".into(),
+                version: "v".into(),
+                image: None,
+            },
+            Duration::from_secs(5),
+        )
+        .await
+        .expect("claim")
+        .expect("a job")
+        .config;
+    assert_eq!(
+        config["agent"]["gamma"], 0.99,
+        "defaults are resolved into the stored config"
+    );
+}
+
+#[test]
+fn the_demo_runs_its_queue_to_the_end() {
+    let dir = tempfile::tempdir().expect("dir");
+    let out = Command::new(POLAB)
+        .args([
+            "demo",
+            "--exit-when-done",
+            "--bind",
+            "127.0.0.1:0",
+            "--database-url",
+        ])
+        .arg(format!("sqlite://{}", dir.path().join("demo.db").display()))
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("polab demo");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("serving on http://127.0.0.1:"), "{stdout}");
+    assert!(
+        stdout.contains("queued 0  running 0  succeeded 4  failed 0"),
+        "{stdout}"
+    );
+    assert_eq!(
+        stdout.lines().filter(|l| l.ends_with("succeeded")).count(),
+        4,
+        "{stdout}"
+    );
+}
