@@ -321,6 +321,9 @@ mod tests {
             panic!("not an epoch: {line}");
         };
         assert!(back.train_return.is_nan() && back.q_loss.is_nan());
-        assert_eq!((back.step, back.test_return, back.cumulative_return), (500, spread, 2.0));
+        assert_eq!(
+            (back.step, back.test_return, back.cumulative_return),
+            (500, spread, 2.0)
+        );
     }
 }

@@ -12,6 +12,8 @@ use rand::SeedableRng;
 pub enum BenchCommand {
     /// Gradient steps and actions per second of the learner, on an environment's sizes.
     Agents(AgentsArgs),
+    /// Metric points the server ingests per second, and the time to read a long series back.
+    Ingest(crate::platform::IngestArgs),
 }
 
 #[derive(Debug, Args)]
@@ -40,7 +42,13 @@ pub struct AgentsArgs {
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
-    let BenchCommand::Agents(args) = command;
+    match command {
+        BenchCommand::Agents(args) => agents(args),
+        BenchCommand::Ingest(args) => crate::platform::bench_ingest(args),
+    }
+}
+
+fn agents(args: AgentsArgs) -> anyhow::Result<()> {
     let registry = Registry::standard();
     let spec = registry.spec(&args.env)?;
     let mut env = registry.make(&spec.id)?;

@@ -425,3 +425,123 @@ async fn print_results(client: &Client, experiment: i64) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// `polab bench ingest`.
+#[derive(Debug, clap::Args)]
+pub struct IngestArgs {
+    /// The store to measure; a fresh SQLite file in a temporary directory when absent. Use an
+    /// empty database: the benchmark submits its own experiment.
+    #[arg(long)]
+    database_url: Option<String>,
+    /// Points each worker uploads.
+    #[arg(long, default_value_t = 100_000)]
+    points: usize,
+    /// Points per batch.
+    #[arg(long, default_value_t = 2000)]
+    batch: usize,
+    /// Workers uploading at once, each for its own job.
+    #[arg(long, default_value_t = 4)]
+    workers: usize,
+}
+
+/// Uploads `points` points per worker over HTTP, as workers do, and reads one series back.
+pub fn bench_ingest(args: IngestArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.points > 0 && args.batch > 0 && args.workers > 0,
+        "sizes must be positive"
+    );
+    let dir = tempfile_dir()?;
+    let url = args
+        .database_url
+        .clone()
+        .unwrap_or_else(|| format!("sqlite://{}", dir.join("bench.db").display()));
+    runtime()?.block_on(async {
+        let store = Store::connect(&url).await?;
+        let (_stop_tx, stop) = watch::channel(false);
+        let (addr, _server) =
+            start_server(store.clone(), "127.0.0.1:0".parse()?, Settings::default(), stop).await?;
+        let base = format!("http://{addr}");
+        let token = |role| {
+            let store = store.clone();
+            async move { polab_server::create_token(&store, role, "bench").await.map(|t| t.token) }
+        };
+        let submitter = Client::new(&base, Some(token(Role::Submitter).await?));
+        let worker = Client::new(&base, Some(token(Role::Worker).await?));
+        let seeds: Vec<u64> = (0..args.workers as u64).collect();
+        submitter
+            .submit(&serde_json::from_value(json!({
+                "name": "ingest benchmark", "config": {"env": "POCanon16-v0"}, "seeds": seeds,
+            }))?)
+            .await?;
+        let mut claims = Vec::new();
+        for w in 0..args.workers {
+            let request = polab_api::ClaimRequest {
+                worker: format!("bench-{w}"),
+                version: polab_runner::VERSION.into(),
+                image: None,
+            };
+            claims.push(worker.claim(&request).await?.claim.context("a job to upload to")?);
+        }
+        let started = std::time::Instant::now();
+        let mut uploads = tokio::task::JoinSet::new();
+        for claim in &claims {
+            let (client, claim, points, batch) = (worker.clone(), claim.clone(), args.points, args.batch);
+            uploads.spawn(async move {
+                for (seq, chunk) in (0..points).collect::<Vec<_>>().chunks(batch).enumerate() {
+                    let batch = polab_api::Batch {
+                        attempt: claim.attempt,
+                        seq: seq as i64,
+                        points: chunk
+                            .iter()
+                            .map(|&i| polab_api::Point {
+                                name: "bench/value".into(),
+                                idx: i as i64,
+                                step: i as i64,
+                                wall_time: i as f64 * 1e-3,
+                                value: (i as f64).sin(),
+                            })
+                            .collect(),
+                        events: Vec::new(),
+                    };
+                    client.upload(claim.job_id, &batch).await?;
+                }
+                Ok::<_, anyhow::Error>(())
+            });
+        }
+        while let Some(done) = uploads.join_next().await {
+            done??;
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        let total = args.points * args.workers;
+        println!(
+            "{}: {total} points from {} workers in batches of {}: {:.2} s, {:.0} points/s",
+            store.dialect().name(),
+            args.workers,
+            args.batch,
+            seconds,
+            total as f64 / seconds
+        );
+        let mut times = Vec::new();
+        for _ in 0..5 {
+            let started = std::time::Instant::now();
+            let series = worker.series(claims[0].execution_id, "bench/value").await?;
+            times.push(started.elapsed().as_secs_f64() * 1e3);
+            anyhow::ensure!(series.value.len() == args.points, "the series came back short");
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "{}: the full series of {} points read back over HTTP in {:.1} ms (median of 5; min {:.1} ms)",
+            store.dialect().name(),
+            args.points,
+            times[2],
+            times[0]
+        );
+        Ok(())
+    })
+}
+
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("polab-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}

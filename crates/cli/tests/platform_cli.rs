@@ -47,7 +47,15 @@ impl Drop for Worker {
 fn worker(server: &str, token: &str, dir: &Path, name: &str, exit_when_idle: bool) -> Worker {
     let mut command = Command::new(POLAB);
     command
-        .args(["work", "--server", server, "--name", name, "--flush-seconds", "0.1"])
+        .args([
+            "work",
+            "--server",
+            server,
+            "--name",
+            name,
+            "--flush-seconds",
+            "0.1",
+        ])
         .arg("--work-dir")
         .arg(dir)
         .env("POLAB_TOKEN", token)

@@ -7,7 +7,6 @@
 //! spelled out by [`Dialect`] beside each other. SQLite takes one connection: it serialises
 //! writers anyway, and one connection makes every statement atomic with no busy retries.
 
-use std::fmt::Write as _;
 use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -36,6 +35,16 @@ impl Dialect {
         match self {
             Self::Postgres => "postgres",
             Self::Sqlite => "sqlite",
+        }
+    }
+
+    /// The placeholder of the `n`th value (from 1) in a built statement. SQLite reads `$N`
+    /// too, but finds each numbered or named value by a linear scan, which makes a multi-row
+    /// INSERT quadratic in its values; its anonymous `?` is bound in order at no cost.
+    fn placeholder(self, n: usize) -> String {
+        match self {
+            Self::Postgres => format!("${n}"),
+            Self::Sqlite => "?".to_owned(),
         }
     }
 
@@ -143,17 +152,19 @@ impl From<Option<String>> for Arg {
     }
 }
 
-/// A statement built piece by piece, with `$N` placeholders that both databases read (sqlx's
-/// own builder writes `?` for `Any`, which PostgreSQL refuses).
-#[derive(Debug, Default)]
+/// A statement built piece by piece, with each database's placeholders (sqlx's own builder
+/// writes `?` for `Any`, which PostgreSQL refuses).
+#[derive(Debug)]
 struct Sql {
+    dialect: Dialect,
     text: String,
     args: Vec<Arg>,
 }
 
 impl Sql {
-    fn new(text: &str) -> Self {
+    fn new(dialect: Dialect, text: &str) -> Self {
         Self {
+            dialect,
             text: text.to_owned(),
             args: Vec::new(),
         }
@@ -166,7 +177,8 @@ impl Sql {
 
     fn bind(&mut self, arg: impl Into<Arg>) -> &mut Self {
         self.args.push(arg.into());
-        let _ = write!(self.text, "${}", self.args.len());
+        self.text
+            .push_str(&self.dialect.placeholder(self.args.len()));
         self
     }
 
@@ -196,6 +208,7 @@ impl Sql {
 
 /// Multi-row INSERTs of `rows` under `head` (`INSERT INTO t (a, b) VALUES `), `tail` after each.
 async fn insert_rows(
+    dialect: Dialect,
     conn: &mut sqlx::AnyConnection,
     head: &str,
     tail: &str,
@@ -204,7 +217,7 @@ async fn insert_rows(
     let mut stored = 0;
     let mut rows = rows.into_iter().peekable();
     while rows.peek().is_some() {
-        let mut sql = Sql::new(head);
+        let mut sql = Sql::new(dialect, head);
         for (k, row) in rows.by_ref().take(ROWS_PER_INSERT).enumerate() {
             if k > 0 {
                 sql.push(", ");
@@ -279,7 +292,22 @@ impl Store {
         let options = AnyPoolOptions::new().acquire_timeout(Duration::from_secs(30));
         let pool = match dialect {
             Dialect::Postgres => options.max_connections(16),
-            Dialect::Sqlite => options.max_connections(1).min_connections(1),
+            // In WAL mode, NORMAL syncs at checkpoints rather than at every commit: a power
+            // cut may lose the last commits but never corrupts the file (SQLite's docs), and
+            // ingest runs several times faster.
+            Dialect::Sqlite => {
+                options
+                    .max_connections(1)
+                    .min_connections(1)
+                    .after_connect(|conn, _| {
+                        Box::pin(async move {
+                            sqlx::query("PRAGMA synchronous = NORMAL")
+                                .execute(conn)
+                                .await?;
+                            Ok(())
+                        })
+                    })
+            }
         }
         .connect(&url)
         .await?;
@@ -358,6 +386,7 @@ impl Store {
         tags.sort();
         tags.dedup();
         insert_rows(
+            self.dialect,
             &mut tx,
             "INSERT INTO experiment_tags (experiment_id, tag) VALUES ",
             "",
@@ -387,6 +416,7 @@ impl Store {
             .await?
             .try_get("id")?;
             insert_rows(
+                self.dialect,
                 &mut tx,
                 "INSERT INTO job_params (job_id, path, value) VALUES ",
                 "",
@@ -404,7 +434,10 @@ impl Store {
     }
 
     async fn job_counts(&self, experiment: Option<i64>) -> Result<Vec<(i64, JobCounts)>> {
-        let mut sql = Sql::new("SELECT experiment_id, state, COUNT(*) AS n FROM jobs");
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT experiment_id, state, COUNT(*) AS n FROM jobs",
+        );
         if let Some(id) = experiment {
             sql.push(" WHERE experiment_id = ").bind(id);
         }
@@ -427,7 +460,7 @@ impl Store {
     }
 
     async fn experiment_rows(&self, id: Option<i64>) -> Result<Vec<Experiment>> {
-        let mut sql = Sql::new("SELECT id, spec, created_at FROM experiments");
+        let mut sql = Sql::new(self.dialect, "SELECT id, spec, created_at FROM experiments");
         if let Some(id) = id {
             sql.push(" WHERE id = ").bind(id);
         }
@@ -713,6 +746,7 @@ impl Store {
         }
         // A point already held (re-sent in another batch) keeps its first value.
         insert_rows(
+            self.dialect,
             &mut tx,
             "INSERT INTO points (execution_id, name, idx, step, wall_time, value) VALUES ",
             " ON CONFLICT DO NOTHING",
@@ -733,6 +767,7 @@ impl Store {
         )
         .await?;
         insert_rows(
+            self.dialect,
             &mut tx,
             "INSERT INTO events (execution_id, seq, pos, body) VALUES ",
             "",
@@ -798,7 +833,7 @@ impl Store {
 
     /// Executions matching a filter, sorted and paged.
     pub async fn executions(&self, filter: &ExecutionFilter) -> Result<Page<Execution>> {
-        let mut conditions = Sql::new(" WHERE 1 = 1");
+        let mut conditions = Sql::new(self.dialect, " WHERE 1 = 1");
         if let Some(id) = filter.experiment {
             conditions.push(" AND e.experiment_id = ").bind(id);
         }
@@ -849,7 +884,7 @@ impl Store {
             return Err(StoreError::Invalid("`limit` may be at most 1000".into()));
         }
         let direction = if descending { "DESC" } else { "ASC" };
-        let mut count = Sql::new("SELECT COUNT(*) AS n FROM executions e");
+        let mut count = Sql::new(self.dialect, "SELECT COUNT(*) AS n FROM executions e");
         count.args.clone_from(&conditions.args);
         count.push(&conditions.text);
         let total = count
@@ -857,9 +892,10 @@ impl Store {
             .fetch_one(&self.pool)
             .await?
             .try_get::<i64, _>("n")? as u64;
-        let mut select = Sql::new(&format!(
-            "SELECT {EXECUTION_COLUMNS} FROM executions e JOIN jobs j ON j.id = e.job_id"
-        ));
+        let mut select = Sql::new(
+            self.dialect,
+            &format!("SELECT {EXECUTION_COLUMNS} FROM executions e JOIN jobs j ON j.id = e.job_id"),
+        );
         select.args = conditions.args;
         select.push(&conditions.text);
         select.push(&format!(

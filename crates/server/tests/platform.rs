@@ -461,7 +461,13 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
             "x".repeat(100 << 10)
         );
         // Method, URL, token, body, and the status expected.
-        type Case<'a> = (reqwest::Method, String, Option<&'a str>, Option<String>, StatusCode);
+        type Case<'a> = (
+            reqwest::Method,
+            String,
+            Option<&'a str>,
+            Option<String>,
+            StatusCode,
+        );
         let cases: Vec<Case> = vec![
             (post.clone(), submit.clone(), Some(&token), Some("{not json".into()), StatusCode::BAD_REQUEST),
             (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": 3}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
