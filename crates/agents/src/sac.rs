@@ -37,7 +37,9 @@ pub struct SacConfig {
     pub tune_alpha: bool,
     /// Learning rate of log alpha.
     pub alpha_learning_rate: f64,
-    /// The episodic cost limit d; `None` trains unconstrained, with no cost critics.
+    /// The episodic cost limit d; `None` trains unconstrained, with no cost critics. Reads a
+    /// number, or `null` or `"none"` (TOML has no null: a grid of limits needs a word for it).
+    #[serde(deserialize_with = "limit_or_none")]
     pub cost_limit: Option<f64>,
     /// Optionally start from a looser limit and tighten to `cost_limit` (thesis 7.9).
     pub cost_limit_schedule: Option<CostLimitSchedule>,
@@ -45,6 +47,23 @@ pub struct SacConfig {
     pub initial_sigma: f64,
     /// Learning rate of sigma, in sigma per unit of cost-critic excess per update.
     pub sigma_learning_rate: f64,
+}
+
+fn limit_or_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Limit {
+        Number(f64),
+        Word(String),
+    }
+    match Option::<Limit>::deserialize(d)? {
+        None => Ok(None),
+        Some(Limit::Number(d)) => Ok(Some(d)),
+        Some(Limit::Word(w)) if w.eq_ignore_ascii_case("none") => Ok(None),
+        Some(Limit::Word(w)) => Err(serde::de::Error::custom(format!(
+            "cost_limit must be a number or \"none\", got \"{w}\""
+        ))),
+    }
 }
 
 impl Default for SacConfig {
@@ -658,4 +677,27 @@ impl Sac {
 /// The value of a one-element tensor.
 fn scalar(t: &Tensor<1>) -> f64 {
     t.clone().into_scalar::<f32>() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cost_limit_reads_as_a_number_null_or_none() {
+        let limit = |text: &str| {
+            serde_json::from_str::<SacConfig>(&format!(r#"{{"cost_limit": {text}}}"#))
+                .map(|c| c.cost_limit)
+                .map_err(|e| e.to_string())
+        };
+        assert_eq!(limit("20"), Ok(Some(20.0)));
+        assert_eq!(limit("null"), Ok(None));
+        assert_eq!(limit(r#""None""#), Ok(None));
+        assert!(limit(r#""twenty""#).is_err_and(|e| e.contains("twenty")));
+        assert_eq!(
+            SacConfig::default().cost_limit,
+            None,
+            "absent: unconstrained"
+        );
+    }
 }

@@ -350,6 +350,14 @@ steps = -5"#,
             "{err} should name {needle}"
         );
     }
+    let shipped = include_str!("../../../experiments/platform/canon-encoders.toml");
+    let e = s
+        .submitter
+        .submit(&toml::from_str(shipped).expect("toml"))
+        .await
+        .expect("valid");
+    assert_eq!(e.jobs.queued, 24, "the shipped experiment expands");
+    s.submitter.cancel(e.id).await.expect("cancelled");
     let spec = toml::from_str(TINY).expect("toml");
     let e = s.submitter.submit(&spec).await.expect("a valid one passes");
     let job = &s.anonymous.jobs(e.id).await.expect("jobs")[0];
