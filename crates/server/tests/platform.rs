@@ -56,6 +56,12 @@ fn claim_request(worker: &str) -> ClaimRequest {
     }
 }
 
+/// Claims a job that must be there.
+async fn claim_one(s: &TestServer, worker: &str) -> polab_api::Claim {
+    let answer = s.worker.claim(&claim_request(worker)).await.expect("claim");
+    answer.claim.expect("a queued job")
+}
+
 fn epoch_points(epochs: std::ops::Range<i64>) -> Vec<Point> {
     epochs
         .map(|e| Point {
@@ -201,13 +207,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
             ))
             .await
             .expect("submitted");
-        let first = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("a job");
+        let first = claim_one(&s, "a").await;
         let beat = Heartbeat {
             attempt: first.attempt,
         };
@@ -230,13 +230,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
             .expect("upload");
         // Worker a goes silent; its lease runs out and b takes the job over.
         tokio::time::sleep(Duration::from_millis(1200)).await;
-        let second = s
-            .worker
-            .claim(&claim_request("b"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("requeued");
+        let second = claim_one(&s, "b").await;
         assert_eq!((second.job_id, second.attempt), (first.job_id, 2));
         for err in [
             s.worker
@@ -329,12 +323,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
             ))
             .await
             .expect("submitted");
-        s.worker
-            .claim(&claim_request("c"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("a job");
+        claim_one(&s, "c").await;
         tokio::time::sleep(Duration::from_millis(1200)).await;
         assert!(
             s.worker
@@ -358,13 +347,7 @@ async fn a_resent_batch_is_stored_once() {
             .submit(&spec(json!({"name": "resend", "config": {"env": "A"}})))
             .await
             .expect("submitted");
-        let claim = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("a job");
+        let claim = claim_one(&s, "a").await;
         let batch = Batch {
             attempt: claim.attempt,
             seq: 0,
@@ -501,13 +484,7 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
             .submit(&spec(json!({"name": "nan", "config": {"env": "A"}})))
             .await
             .expect("submitted");
-        let claim = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("a job");
+        let claim = claim_one(&s, "a").await;
         let mut points = epoch_points(0..3);
         points[2].value = f64::NAN;
         let bad = Batch {
@@ -678,13 +655,7 @@ async fn cancel_stops_queued_jobs_and_reaches_running_ones_by_heartbeat() {
             ))
             .await
             .expect("submitted");
-        let claim = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-            .expect("a job");
+        let claim = claim_one(&s, "a").await;
         let after = s.submitter.cancel(e.id).await.expect("cancelled");
         assert_eq!(
             (after.jobs.cancelled, after.jobs.running),
