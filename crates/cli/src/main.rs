@@ -42,6 +42,8 @@ enum Command {
     Submit(platform::SubmitArgs),
     /// Show an experiment's job counts by state.
     Status(platform::StatusArgs),
+    /// Check that a server answers (exit 0) or not (exit 1).
+    Health(platform::HealthArgs),
     /// Work a server's queue: claim jobs, train them, stream their metrics.
     Work(Box<platform::WorkArgs>),
 }
@@ -66,6 +68,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Token(command) => platform::token(command),
         Command::Submit(args) => platform::submit(args),
         Command::Status(args) => platform::status(args),
+        Command::Health(args) => platform::health(args),
         Command::Work(args) => platform::work(*args),
     }
 }

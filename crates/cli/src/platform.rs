@@ -103,6 +103,13 @@ pub struct StatusArgs {
     server: ServerArgs,
 }
 
+/// `polab health`.
+#[derive(Debug, clap::Args)]
+pub struct HealthArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+}
+
 /// `polab work`.
 #[derive(Debug, clap::Args)]
 pub struct WorkArgs {
@@ -276,6 +283,16 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     })
 }
 
+/// `polab health`: exit 0 when the server answers (the images' health check).
+pub fn health(args: HealthArgs) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        let health = args.server.client().health().await?;
+        anyhow::ensure!(health.status == "ok", "the server says {}", health.status);
+        println!("ok: polab {} on {}", health.version, health.database);
+        Ok(())
+    })
+}
+
 fn worker_config(args: &WorkArgs) -> anyhow::Result<WorkerConfig> {
     anyhow::ensure!(
         args.flush_seconds.is_finite() && args.flush_seconds > 0.0,
@@ -341,7 +358,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             ),
         );
         let experiment = submitter.submit(&demo_spec()).await?;
-        println!("polab demo: serving on {base}/ (the API under {base}/api/)");
+        println!("polab demo: serving on {base}/api/ (described at {base}/api/openapi.json)");
         println!(
             "experiment {}: {} jobs, two workers",
             experiment.id,
@@ -375,7 +392,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         }
         print_results(&submitter, experiment.id).await?;
         if !args.exit_when_done {
-            println!("serving on {base}/ until Ctrl-C");
+            println!("serving on {base}/api/ until Ctrl-C");
         }
         for w in workers {
             w.await??;

@@ -405,6 +405,7 @@ fn the_demo_runs_its_queue_to_the_end() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("serving on http://127.0.0.1:"), "{stdout}");
+    assert!(stdout.contains("/api/openapi.json"), "{stdout}");
     assert!(
         stdout.contains("queued 0  running 0  succeeded 4  failed 0"),
         "{stdout}"
@@ -413,5 +414,68 @@ fn the_demo_runs_its_queue_to_the_end() {
         stdout.lines().filter(|l| l.ends_with("succeeded")).count(),
         4,
         "{stdout}"
+    );
+}
+
+#[test]
+fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
+    let dir = tempfile::tempdir().expect("dir");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let url = format!("http://127.0.0.1:{port}");
+    // Configured through the environment, as the server image configures it.
+    let mut server = Worker(
+        Command::new(POLAB)
+            .arg("serve")
+            .env(
+                "POLAB_DATABASE_URL",
+                format!("sqlite://{}", dir.path().join("p.db").display()),
+            )
+            .env("POLAB_BIND", format!("127.0.0.1:{port}"))
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .expect("polab serve"),
+    );
+    let health = || {
+        Command::new(POLAB)
+            .arg("health")
+            .env("POLAB_SERVER", &url)
+            .output()
+            .expect("polab health")
+    };
+    let started = Instant::now();
+    let answer = loop {
+        let out = health();
+        if out.status.success() {
+            break String::from_utf8_lossy(&out.stdout).into_owned();
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(20),
+            "the server never answered"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(
+        answer.starts_with("ok: polab") && answer.contains("sqlite"),
+        "{answer}"
+    );
+    let pid = server.0.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .expect("kill")
+            .success()
+    );
+    assert!(
+        wait_exit(&mut server, Duration::from_secs(10)).success(),
+        "exit 0 on SIGTERM"
+    );
+    assert_eq!(
+        health().status.code(),
+        Some(1),
+        "a server that is down fails the check"
     );
 }
