@@ -21,8 +21,8 @@ use polab_envs::Registry;
 use serde_json::Value;
 use tokio::sync::{mpsc, watch};
 
-/// The code version a worker reports: `POLAB_VERSION` at build time (the images bake in the git
-/// commit), else the crate's version.
+/// The code version a worker reports: the git commit it was built from (`build.rs`; the images
+/// pass it as `POLAB_VERSION`), else the crate's version.
 pub const VERSION: &str = match option_env!("POLAB_VERSION") {
     Some(v) => v,
     None => env!("CARGO_PKG_VERSION"),
