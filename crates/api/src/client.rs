@@ -7,9 +7,9 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::{
-    Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution, ExecutionDetail,
-    ExecutionFilter, Experiment, ExperimentSpec, Finish, Health, Heartbeat, HeartbeatResponse, Job,
-    NewToken, Page, RunEvent, Series, TokenRequest,
+    Aggregation, Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution,
+    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, GroupSeries, Health,
+    Heartbeat, HeartbeatResponse, Job, NewToken, Page, RunEvent, Series, TokenRequest,
 };
 
 /// Why a call failed.
@@ -176,6 +176,21 @@ impl Client {
         Self::send(
             self.request(reqwest::Method::GET, "/api/executions")
                 .query(&filter.to_query()),
+        )
+        .await
+    }
+
+    /// `GET /api/aggregate`: a metric over the filtered executions, per group and x.
+    pub async fn aggregate(
+        &self,
+        filter: &ExecutionFilter,
+        aggregation: &Aggregation,
+    ) -> Result<Vec<GroupSeries>, ClientError> {
+        let mut query = filter.to_query();
+        query.extend(aggregation.to_query());
+        Self::send(
+            self.request(reqwest::Method::GET, "/api/aggregate")
+                .query(&query),
         )
         .await
     }

@@ -597,3 +597,104 @@ mod tests {
         assert!(!Role::Submitter.allows(Role::Admin));
     }
 }
+
+/// The x axis of an aggregated series.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum XAxis {
+    /// Environment steps.
+    #[default]
+    Step,
+    /// The point's position in its series: the epoch, for per-epoch series.
+    Index,
+    /// Seconds of training.
+    WallTime,
+    /// The point's rank in its series (0, 1, ...): the episode, for per-episode series.
+    Episode,
+}
+
+text_enum!(XAxis { Step => "step", Index => "index", WallTime => "wall_time", Episode => "episode" });
+
+/// One group's series, aggregated over its executions per x.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct GroupSeries {
+    /// The group's values of the group-by paths.
+    #[schema(value_type = Object)]
+    pub key: Map<String, Value>,
+    /// Executions in the group.
+    pub executions: u64,
+    /// x: the bucket's start when downsampled.
+    pub x: Vec<f64>,
+    /// Mean over the executions (each execution's bucket mean first, when downsampled).
+    pub mean: Vec<f64>,
+    /// Sample standard deviation (n - 1) over the executions; 0 where n = 1.
+    pub std: Vec<f64>,
+    /// Smallest value of any execution (over the whole bucket, when downsampled).
+    pub min: Vec<f64>,
+    /// Largest value of any execution.
+    pub max: Vec<f64>,
+    /// Executions with a value at this x.
+    pub count: Vec<u64>,
+}
+
+/// An aggregation: which series, on which x, grouped by which settings.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Aggregation {
+    /// The metric series, such as `test/return`.
+    pub metric: String,
+    /// The x axis.
+    pub x: XAxis,
+    /// Dotted setting paths to group by; `None`: every setting that varies among the
+    /// filtered executions except the seed (seeds collapsed).
+    pub group_by: Option<Vec<String>>,
+    /// Downsample to at most this many buckets of x per group.
+    pub buckets: Option<u64>,
+}
+
+impl Aggregation {
+    /// The aggregation as query pairs (beside the filter's).
+    pub fn to_query(&self) -> Vec<(String, String)> {
+        let mut q = vec![
+            ("metric".to_owned(), self.metric.clone()),
+            ("x".to_owned(), self.x.as_str().to_owned()),
+        ];
+        if let Some(paths) = &self.group_by {
+            q.push(("group_by".to_owned(), paths.join(",")));
+        }
+        if let Some(b) = self.buckets {
+            q.push(("buckets".to_owned(), b.to_string()));
+        }
+        q
+    }
+
+    /// Splits query pairs into an aggregation and the filter of its executions. `group_by=`
+    /// (empty) groups everything together; no `group_by` collapses only the seeds.
+    pub fn from_query(pairs: &[(String, String)]) -> Result<(Self, ExecutionFilter), String> {
+        let mut aggregation = Self::default();
+        let mut rest = Vec::new();
+        for (k, v) in pairs {
+            match k.as_str() {
+                "metric" => aggregation.metric.clone_from(v),
+                "x" => aggregation.x = v.parse()?,
+                "group_by" => {
+                    aggregation.group_by = Some(
+                        v.split(',')
+                            .filter(|p| !p.is_empty())
+                            .map(str::to_owned)
+                            .collect(),
+                    );
+                }
+                "buckets" => {
+                    aggregation.buckets = Some(v.parse().map_err(|_| {
+                        "query parameter `buckets` must be a positive integer".to_owned()
+                    })?);
+                }
+                _ => rest.push((k.clone(), v.clone())),
+            }
+        }
+        if aggregation.metric.is_empty() {
+            return Err("query parameter `metric` is required".into());
+        }
+        Ok((aggregation, ExecutionFilter::from_query(&rest)?))
+    }
+}

@@ -553,6 +553,28 @@ pub fn bench_ingest(args: IngestArgs) -> anyhow::Result<()> {
             times[2],
             times[0]
         );
+        // What a chart asks: every execution's series, seeds collapsed, bucketed in the store.
+        let chart = polab_api::Aggregation {
+            metric: "bench/value".into(),
+            x: polab_api::XAxis::Step,
+            group_by: None,
+            buckets: Some(500),
+        };
+        let mut times = Vec::new();
+        for _ in 0..5 {
+            let started = std::time::Instant::now();
+            let groups = worker.aggregate(&ExecutionFilter::default(), &chart).await?;
+            times.push(started.elapsed().as_secs_f64() * 1e3);
+            anyhow::ensure!(groups.len() == 1 && groups[0].count[0] == args.workers as u64, "a short aggregate");
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "{}: {} executions x {} points aggregated into 500 buckets over HTTP in {:.1} ms (median of 5)",
+            store.dialect().name(),
+            args.workers,
+            args.points,
+            times[2]
+        );
         Ok(())
     })
 }

@@ -7,9 +7,9 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::{Json, Router};
 use polab_api::{
-    Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution, ExecutionDetail,
-    ExecutionFilter, Experiment, ExperimentSpec, Finish, Health, Heartbeat, HeartbeatResponse, Job,
-    NewToken, Page, Role, RunEvent, Series, TokenRequest,
+    Aggregation, Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution,
+    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, GroupSeries, Health,
+    Heartbeat, HeartbeatResponse, Job, NewToken, Page, Role, RunEvent, Series, TokenRequest,
 };
 use serde::Deserialize;
 use tower_http::catch_panic::CatchPanicLayer;
@@ -272,6 +272,37 @@ async fn list_executions(
     Ok(Json(state.store.executions(&filter).await?))
 }
 
+/// The query of an aggregation (documentation only: it is parsed as pairs, with the
+/// executions list's filters beside it).
+#[derive(Deserialize, IntoParams)]
+#[allow(dead_code)]
+struct AggregateQuery {
+    /// The metric series, such as `test/return`.
+    metric: String,
+    /// x axis: step, index, wall_time or episode.
+    x: Option<String>,
+    /// Comma-separated setting paths to group by; absent: every varying setting but the seed.
+    group_by: Option<String>,
+    /// Downsample to at most this many buckets of x.
+    buckets: Option<u64>,
+}
+
+/// A metric aggregated over the filtered executions (any filter of `/api/executions`), per
+/// group of settings and per x: mean, sample std, min, max and count, computed in the store.
+#[utoipa::path(get, path = "/api/aggregate", params(AggregateQuery, ExecutionQuery),
+    responses((status = 200, body = Vec<GroupSeries>), (status = 422, body = ErrorBody)))]
+async fn aggregate(
+    State(state): State<AppState>,
+    caller: Caller,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+) -> Answer<Vec<GroupSeries>> {
+    caller.may_read(&state)?;
+    let Query(pairs) = query?;
+    let (aggregation, filter) = Aggregation::from_query(&pairs)
+        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e))?;
+    Ok(Json(state.store.aggregate(&filter, &aggregation).await?))
+}
+
 /// One execution with its resolved configuration and its series.
 #[utoipa::path(get, path = "/api/executions/{id}", params(("id" = i64, Path)),
     responses((status = 200, body = ExecutionDetail), (status = 404, body = ErrorBody)))]
@@ -363,6 +394,7 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(upload))
         .routes(routes!(finish))
         .routes(routes!(list_executions))
+        .routes(routes!(aggregate))
         .routes(routes!(get_execution))
         .routes(routes!(execution_series))
         .routes(routes!(execution_events))

@@ -48,6 +48,15 @@ impl Dialect {
         }
     }
 
+    /// The largest multiple of `width` at or below `x` (x >= 0): PostgreSQL rounds a cast to an
+    /// integer, SQLite truncates it.
+    fn bucket(self, x: &str, width: &str) -> String {
+        match self {
+            Self::Postgres => format!("FLOOR({x} / {width}) * {width}"),
+            Self::Sqlite => format!("CAST({x} / {width} AS BIGINT) * {width}"),
+        }
+    }
+
     /// The row lock of a claim: PostgreSQL's claimers skip each other's rows; SQLite's single
     /// connection runs one claim at a time.
     fn claim_lock(self) -> &'static str {
@@ -831,9 +840,9 @@ impl Store {
             .ok_or_else(|| StoreError::NotFound(format!("no job {job}")))
     }
 
-    /// Executions matching a filter, sorted and paged.
-    pub async fn executions(&self, filter: &ExecutionFilter) -> Result<Page<Execution>> {
-        let mut conditions = Sql::new(self.dialect, " WHERE 1 = 1");
+    /// Appends the WHERE clause of a filter over executions `e`.
+    fn push_conditions(conditions: &mut Sql, filter: &ExecutionFilter) {
+        conditions.push(" WHERE 1 = 1");
         if let Some(id) = filter.experiment {
             conditions.push(" AND e.experiment_id = ").bind(id);
         }
@@ -860,6 +869,10 @@ impl Store {
                 .bind(canonical(value))
                 .push(")");
         }
+    }
+
+    /// Executions matching a filter, sorted and paged.
+    pub async fn executions(&self, filter: &ExecutionFilter) -> Result<Page<Execution>> {
         let sort = filter.sort.as_deref().unwrap_or("-id");
         let (column, descending) = match sort.strip_prefix('-') {
             Some(column) => (column, true),
@@ -885,8 +898,7 @@ impl Store {
         }
         let direction = if descending { "DESC" } else { "ASC" };
         let mut count = Sql::new(self.dialect, "SELECT COUNT(*) AS n FROM executions e");
-        count.args.clone_from(&conditions.args);
-        count.push(&conditions.text);
+        Self::push_conditions(&mut count, filter);
         let total = count
             .query()
             .fetch_one(&self.pool)
@@ -896,8 +908,7 @@ impl Store {
             self.dialect,
             &format!("SELECT {EXECUTION_COLUMNS} FROM executions e JOIN jobs j ON j.id = e.job_id"),
         );
-        select.args = conditions.args;
-        select.push(&conditions.text);
+        Self::push_conditions(&mut select, filter);
         select.push(&format!(
             " ORDER BY e.{column} {direction}, e.id {direction} LIMIT "
         ));
@@ -913,6 +924,117 @@ impl Store {
             .map(execution)
             .collect::<Result<_>>()?;
         Ok(Page { total, items })
+    }
+
+    /// The settings that vary among the filtered executions, the seed aside: the default
+    /// grouping, which collapses seeds.
+    pub async fn varying_settings(&self, filter: &ExecutionFilter) -> Result<Vec<String>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT p.path FROM job_params p WHERE p.job_id IN (SELECT e.job_id FROM executions e",
+        );
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") GROUP BY p.path HAVING COUNT(DISTINCT p.value) > 1 ORDER BY p.path");
+        let mut paths = Vec::new();
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let path: String = row.try_get("path")?;
+            if path != polab_api::SEED_PATH {
+                paths.push(path);
+            }
+        }
+        Ok(paths)
+    }
+
+    /// A metric aggregated over the filtered executions, per group and x, in the database:
+    /// each execution's points are averaged per x (or per bucket of x), then mean, sample
+    /// std, min, max and count are taken over the group's executions.
+    pub async fn aggregate(
+        &self,
+        filter: &ExecutionFilter,
+        aggregation: &polab_api::Aggregation,
+    ) -> Result<Vec<polab_api::GroupSeries>> {
+        use polab_api::XAxis;
+        let group_by = match &aggregation.group_by {
+            Some(paths) => paths.clone(),
+            None => self.varying_settings(filter).await?,
+        };
+        let raw_x = match aggregation.x {
+            XAxis::Step => "p.step",
+            XAxis::Index => "p.idx",
+            XAxis::WallTime => "p.wall_time",
+            XAxis::Episode => "ROW_NUMBER() OVER (PARTITION BY p.execution_id ORDER BY p.idx) - 1",
+        };
+        let mut sql = Sql::new(self.dialect, "WITH sel AS (SELECT e.id AS eid, ");
+        // The group's key: a JSON array of the canonical values, parsed back below.
+        if group_by.is_empty() {
+            sql.push("'[]'");
+        } else {
+            sql.push("'[' || ");
+            for (k, path) in group_by.iter().enumerate() {
+                if k > 0 {
+                    sql.push(" || ',' || ");
+                }
+                sql.push("COALESCE((SELECT jp.value FROM job_params jp WHERE jp.job_id = e.job_id AND jp.path = ")
+                    .bind(path.as_str())
+                    .push("), 'null')");
+            }
+            sql.push(" || ']'");
+        }
+        sql.push(" AS grp FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        sql.push("), raw AS (SELECT sel.grp AS grp, p.execution_id AS eid, ")
+            .push(raw_x)
+            .push(" AS x, p.value AS value FROM points p JOIN sel ON p.execution_id = sel.eid WHERE p.name = ")
+            .bind(aggregation.metric.as_str())
+            .push(")");
+        let x = match aggregation.buckets {
+            None => "x".to_owned(),
+            Some(0) => return Err(StoreError::Invalid("`buckets` must be at least 1".into())),
+            Some(buckets) => {
+                // Equal buckets over [0, max x]; a hair wider than max / buckets so that the
+                // largest x falls in the last bucket, not one past it.
+                let width = format!(
+                    "(SELECT CASE WHEN MAX(x) > 0 \
+                     THEN CAST(MAX(x) AS DOUBLE PRECISION) * 1.000001 / {buckets} ELSE 1.0 END FROM raw)"
+                );
+                self.dialect.bucket("x", &width)
+            }
+        };
+        sql.push(&format!(
+            ", per_run AS (SELECT grp, eid, {x} AS bx, AVG(value) AS mean, MIN(value) AS lo,              MAX(value) AS hi FROM raw GROUP BY grp, eid, bx)              SELECT grp, CAST(bx AS DOUBLE PRECISION) AS x, AVG(mean) AS mean, SUM(mean * mean) AS sq, MIN(lo) AS lo,              MAX(hi) AS hi, COUNT(*) AS n FROM per_run GROUP BY grp, bx ORDER BY grp, bx"
+        ));
+        let mut groups: Vec<polab_api::GroupSeries> = Vec::new();
+        let mut last_key = None;
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let grp: String = row.try_get("grp")?;
+            if last_key.as_ref() != Some(&grp) {
+                let values: Vec<Value> = json(&grp)?;
+                groups.push(polab_api::GroupSeries {
+                    key: group_by.iter().cloned().zip(values).collect(),
+                    ..Default::default()
+                });
+                last_key = Some(grp);
+            }
+            let g = groups
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no group".into()))?;
+            let n = row.try_get::<i64, _>("n")? as u64;
+            let mean: f64 = row.try_get("mean")?;
+            let sq: f64 = row.try_get("sq")?;
+            let var = if n > 1 {
+                ((sq - n as f64 * mean * mean) / (n - 1) as f64).max(0.0)
+            } else {
+                0.0
+            };
+            g.x.push(row.try_get("x")?);
+            g.mean.push(mean);
+            g.std.push(var.sqrt());
+            g.min.push(row.try_get("lo")?);
+            g.max.push(row.try_get("hi")?);
+            g.count.push(n);
+            g.executions = g.executions.max(n);
+        }
+        Ok(groups)
     }
 
     /// One execution with its configuration and the series it holds.

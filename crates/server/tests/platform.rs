@@ -774,7 +774,7 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         serde_json::to_value(polab_server::openapi()).expect("json")
     );
     let paths = doc["paths"].as_object().expect("paths");
-    assert_eq!(paths.len(), 14, "{:?}", paths.keys().collect::<Vec<_>>());
+    assert_eq!(paths.len(), 15, "{:?}", paths.keys().collect::<Vec<_>>());
     for (path, item) in paths {
         for method in item.as_object().expect("methods").keys() {
             let url = format!("{}{}", s.url(), path.replace("{id}", "1"));
@@ -786,5 +786,174 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
                 "{method} {path} is documented but not routed"
             );
         }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn aggregation_collapses_seeds_and_downsamples_in_the_store() {
+    use polab_api::{Aggregation, XAxis};
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        s.submitter
+            .submit(&spec(json!({
+                "name": "agg", "seeds": [1, 2, 3], "config": {"env": "A"},
+                "grid": {"agent.cost_limit": [10, 20]},
+            })))
+            .await
+            .expect("submitted");
+        // Seed 3's runs are one epoch short; values encode the cost limit, seed and epoch.
+        while let Some(claim) = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+        {
+            let limit = claim.config["agent"]["cost_limit"]
+                .as_f64()
+                .expect("a limit");
+            let seed = claim.config["seed"].as_f64().expect("a seed");
+            let epochs = if seed == 3.0 { 2 } else { 3 };
+            let mut points: Vec<Point> = (0..epochs)
+                .map(|e| Point {
+                    name: "test/return".into(),
+                    idx: e,
+                    step: 1000 * (e + 1),
+                    wall_time: e as f64,
+                    value: limit * 10.0 + 10.0 * e as f64 + seed,
+                })
+                .collect();
+            points.extend((0..1000).map(|i| Point {
+                name: "episode/return".into(),
+                idx: i,
+                step: i,
+                wall_time: i as f64,
+                value: (i as f64 * 0.1).sin() * seed,
+            }));
+            let batch = Batch {
+                attempt: claim.attempt,
+                seq: 0,
+                points,
+                events: vec![],
+            };
+            s.worker.upload(claim.job_id, &batch).await.expect("upload");
+        }
+        let all = ExecutionFilter::default();
+        let by_default = Aggregation {
+            metric: "test/return".into(),
+            x: XAxis::Index,
+            ..Default::default()
+        };
+        let groups = s
+            .anonymous
+            .aggregate(&all, &by_default)
+            .await
+            .expect("aggregate");
+        assert_eq!(
+            groups.len(),
+            2,
+            "{dialect:?}: seeds collapsed, one group per cost limit"
+        );
+        let ten = &groups[0];
+        assert_eq!(
+            ten.key,
+            json!({"agent.cost_limit": 10})
+                .as_object()
+                .expect("a map")
+                .clone()
+        );
+        assert_eq!(ten.executions, 3);
+        assert_eq!(ten.x, [0.0, 1.0, 2.0]);
+        assert_eq!(ten.count, [3, 3, 2], "seed 3 has no epoch 2");
+        assert_eq!(ten.mean, [102.0, 112.0, 121.5]);
+        assert_eq!(ten.min, [101.0, 111.0, 121.0]);
+        assert_eq!(ten.max, [103.0, 113.0, 122.0]);
+        let expected_std = [1.0, 1.0, 0.5f64.sqrt()];
+        assert!(
+            ten.std
+                .iter()
+                .zip(expected_std)
+                .all(|(a, b)| (a - b).abs() < 1e-9),
+            "{:?}",
+            ten.std
+        );
+        assert_eq!(groups[1].mean[0], 202.0);
+
+        let together = Aggregation {
+            group_by: Some(vec![]),
+            ..by_default.clone()
+        };
+        let one = s
+            .anonymous
+            .aggregate(&all, &together)
+            .await
+            .expect("aggregate");
+        assert_eq!((one.len(), one[0].count[0], one[0].mean[0]), (1, 6, 152.0));
+        let by_seed = Aggregation {
+            group_by: Some(vec!["seed".into()]),
+            ..by_default.clone()
+        };
+        assert_eq!(
+            s.anonymous
+                .aggregate(&all, &by_seed)
+                .await
+                .expect("aggregate")
+                .len(),
+            3
+        );
+        let only_20 = ExecutionFilter {
+            params: vec![("agent.cost_limit".into(), json!(20))],
+            ..all.clone()
+        };
+        let filtered = s
+            .anonymous
+            .aggregate(&only_20, &together)
+            .await
+            .expect("aggregate");
+        assert_eq!((filtered.len(), filtered[0].mean[0]), (1, 202.0));
+
+        // 1000 points per run into at most 10 buckets, keeping each bucket's extremes.
+        let long = Aggregation {
+            metric: "episode/return".into(),
+            x: XAxis::Step,
+            group_by: Some(vec![]),
+            buckets: Some(10),
+        };
+        let down = &s.anonymous.aggregate(&all, &long).await.expect("aggregate")[0];
+        assert_eq!(down.x.len(), 10, "{dialect:?}: {:?}", down.x);
+        assert!(down.x.windows(2).all(|w| w[0] < w[1]) && down.x[0] == 0.0);
+        let top = down.max.iter().copied().fold(f64::MIN, f64::max);
+        let bottom = down.min.iter().copied().fold(f64::MAX, f64::min);
+        let true_max = (0..1000)
+            .map(|i| (i as f64 * 0.1).sin() * 3.0)
+            .fold(f64::MIN, f64::max);
+        assert!((top - true_max).abs() < 1e-9 && (bottom + true_max).abs() < 1e-2);
+        assert!(down.count.iter().all(|&n| n == 6));
+        let episodes = Aggregation {
+            x: XAxis::Episode,
+            buckets: None,
+            ..long
+        };
+        let ranked = &s
+            .anonymous
+            .aggregate(&all, &episodes)
+            .await
+            .expect("aggregate")[0];
+        assert_eq!((ranked.x.len(), ranked.x[999]), (1000, 999.0));
+
+        let bad = s
+            .anonymous
+            .aggregate(
+                &all,
+                &Aggregation {
+                    buckets: Some(0),
+                    ..by_default
+                },
+            )
+            .await;
+        assert_eq!(
+            bad.expect_err("refused").status(),
+            Some(StatusCode::UNPROCESSABLE_ENTITY)
+        );
     }
 }
