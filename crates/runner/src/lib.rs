@@ -540,3 +540,78 @@ async fn run_job(
     }
     Ok(summary)
 }
+
+#[cfg(test)]
+mod tests {
+    use polab_agents::events::{EpochRecord, Spread};
+
+    use super::*;
+
+    #[test]
+    fn events_become_points_and_missing_figures_no_point() {
+        let mut metrics = Metrics::default();
+        let episode = |phase, step| {
+            Event::Episode(EpisodeRecord {
+                phase,
+                epoch: 0,
+                step,
+                ret: 5.0,
+                cost: 1.0,
+                length: 30,
+            })
+        };
+        metrics.add(&episode(Phase::Train, 30), 0.5);
+        metrics.add(&episode(Phase::Test, 100), 0.5);
+        let epoch = EpochRecord {
+            epoch: 2,
+            step: 300,
+            updates: 250,
+            wall_time: 4.0,
+            steps_per_second: 75.0,
+            train_return: f64::NAN,
+            train_cost: f64::NAN,
+            test_return: Spread::of([1.0, 3.0]),
+            test_cost: Spread::of([0.0, 0.0]),
+            alpha: 0.5,
+            sigma: 0.0,
+            q_loss: 1.0,
+            cost_q_loss: f64::NAN,
+            actor_loss: -1.0,
+            entropy: 0.1,
+            cost_threshold: f64::NAN,
+            cumulative_return: 10.0,
+            cumulative_cost: 2.0,
+        };
+        metrics.add(&Event::Epoch(epoch), 4.0);
+        let names: Vec<(&str, i64, i64)> = metrics
+            .points
+            .iter()
+            .map(|p| (p.name.as_str(), p.idx, p.step))
+            .collect();
+        assert_eq!(
+            &names[..3],
+            [
+                ("episode/return", 30, 30),
+                ("episode/cost", 30, 30),
+                ("episode/length", 30, 30)
+            ]
+        );
+        assert!(names.contains(&("test/return", 2, 300)));
+        assert!(
+            !names
+                .iter()
+                .any(|(n, ..)| ["train/return", "loss/cost_q", "cost_threshold"].contains(n))
+        );
+        assert!(metrics.points.iter().all(|p| p.value.is_finite()));
+        let test_return = metrics
+            .points
+            .iter()
+            .find(|p| p.name == "test/return")
+            .expect("a point");
+        assert_eq!((test_return.value, test_return.wall_time), (2.0, 4.0));
+        assert!(
+            metrics.events.is_empty(),
+            "episodes and epochs travel as points only"
+        );
+    }
+}
