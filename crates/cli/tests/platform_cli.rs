@@ -37,6 +37,15 @@ encoder = { kind = "mlp", hidden = 16, layers = 1 }
 /// A child process killed when dropped, so that a failing test leaves none behind.
 struct Worker(Child);
 
+impl Worker {
+    /// Sends SIGTERM, as `docker stop` and Kubernetes do.
+    fn terminate(&self) {
+        let pid = self.0.id().to_string();
+        let sent = Command::new("kill").args(["-TERM", &pid]).status();
+        assert!(sent.expect("kill runs").success(), "SIGTERM to {pid}");
+    }
+}
+
 impl Drop for Worker {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -243,14 +252,7 @@ async fn sigterm_hands_the_job_back_and_it_resumes_from_the_checkpoint() {
     let mut a = worker(&s.url(), &token, dir.path(), "a", false);
     first_epoch(&s.anonymous, experiment).await;
     let stopped = Instant::now();
-    let pid = a.0.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .expect("kill")
-            .success()
-    );
+    a.terminate();
     assert!(
         wait_exit(&mut a, Duration::from_secs(20)).success(),
         "exit 0 after SIGTERM"
@@ -461,14 +463,7 @@ fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
         answer.starts_with("ok: polab") && answer.contains("sqlite"),
         "{answer}"
     );
-    let pid = server.0.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .expect("kill")
-            .success()
-    );
+    server.terminate();
     assert!(
         wait_exit(&mut server, Duration::from_secs(10)).success(),
         "exit 0 on SIGTERM"

@@ -563,47 +563,50 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
             async move { client.executions(&filter).await.expect("executions").total }
         };
         let f = ExecutionFilter::default;
-        assert_eq!(count(f()).await, 7, "{dialect:?}");
-        assert_eq!(
-            count(ExecutionFilter {
-                env: Some("POSail20-v0".into()),
-                ..f()
-            })
-            .await,
-            3
-        );
-        assert_eq!(
-            count(ExecutionFilter {
-                encoder: Some("gru".into()),
-                ..f()
-            })
-            .await,
-            2
-        );
-        assert_eq!(
-            count(ExecutionFilter {
-                tag: Some("thesis".into()),
-                ..f()
-            })
-            .await,
-            4
-        );
-        assert_eq!(
-            count(ExecutionFilter {
-                state: Some(ExecutionState::Failed),
-                ..f()
-            })
-            .await,
-            2
-        );
-        assert_eq!(
-            count(ExecutionFilter {
-                experiment: Some(canon.id),
-                ..f()
-            })
-            .await,
-            4
-        );
+        for (filter, expected) in [
+            (f(), 7),
+            (
+                ExecutionFilter {
+                    env: Some("POSail20-v0".into()),
+                    ..f()
+                },
+                3,
+            ),
+            (
+                ExecutionFilter {
+                    encoder: Some("gru".into()),
+                    ..f()
+                },
+                2,
+            ),
+            (
+                ExecutionFilter {
+                    tag: Some("thesis".into()),
+                    ..f()
+                },
+                4,
+            ),
+            (
+                ExecutionFilter {
+                    state: Some(ExecutionState::Failed),
+                    ..f()
+                },
+                2,
+            ),
+            (
+                ExecutionFilter {
+                    experiment: Some(canon.id),
+                    ..f()
+                },
+                4,
+            ),
+        ] {
+            assert_eq!(
+                count(filter.clone()).await,
+                expected,
+                "{dialect:?} {filter:?}"
+            );
+        }
         let param = |path: &str, value: Value| ExecutionFilter {
             params: vec![(path.into(), value)],
             ..f()
