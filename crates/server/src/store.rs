@@ -250,6 +250,22 @@ fn json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
 const EXECUTION_COLUMNS: &str = "e.id, e.job_id, e.experiment_id, e.attempt, e.state, e.worker, \
      e.version, e.image, e.env, e.encoder, e.seed, j.params, e.started_at, e.ended_at, e.error";
 
+const JOB_COLUMNS: &str = "id, experiment_id, state, attempt, params, env, encoder, seed, error";
+
+fn job(row: &AnyRow) -> Result<polab_api::Job> {
+    Ok(polab_api::Job {
+        id: row.try_get("id")?,
+        experiment_id: row.try_get("experiment_id")?,
+        state: parse(&row.try_get::<String, _>("state")?)?,
+        attempt: row.try_get::<i64, _>("attempt")? as u32,
+        params: json::<Map<String, Value>>(&row.try_get::<String, _>("params")?)?,
+        env: row.try_get("env")?,
+        encoder: row.try_get("encoder")?,
+        seed: row.try_get::<i64, _>("seed")? as u64,
+        error: row.try_get("error")?,
+    })
+}
+
 fn execution(row: &AnyRow) -> Result<Execution> {
     Ok(Execution {
         id: row.try_get("id")?,
@@ -514,28 +530,25 @@ impl Store {
     /// The jobs of an experiment, in order.
     pub async fn jobs(&self, experiment: i64) -> Result<Vec<polab_api::Job>> {
         self.experiment(experiment).await?;
-        sqlx::query(
-            "SELECT id, experiment_id, state, attempt, params, env, encoder, seed, error \
-             FROM jobs WHERE experiment_id = $1 ORDER BY id",
-        )
+        sqlx::query(&format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE experiment_id = $1 ORDER BY id"
+        ))
         .bind(experiment)
         .fetch_all(&self.pool)
         .await?
         .iter()
-        .map(|row| {
-            Ok(polab_api::Job {
-                id: row.try_get("id")?,
-                experiment_id: row.try_get("experiment_id")?,
-                state: parse(&row.try_get::<String, _>("state")?)?,
-                attempt: row.try_get::<i64, _>("attempt")? as u32,
-                params: json::<Map<String, Value>>(&row.try_get::<String, _>("params")?)?,
-                env: row.try_get("env")?,
-                encoder: row.try_get("encoder")?,
-                seed: row.try_get::<i64, _>("seed")? as u64,
-                error: row.try_get("error")?,
-            })
-        })
+        .map(job)
         .collect()
+    }
+
+    /// One job.
+    pub async fn job(&self, id: i64) -> Result<polab_api::Job> {
+        let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+        job(&row)
     }
 
     /// Cancels an experiment: queued jobs at once, running ones at their next heartbeat.
@@ -828,16 +841,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
-        let experiment: i64 = sqlx::query("SELECT experiment_id FROM jobs WHERE id = $1")
-            .bind(job)
-            .fetch_one(&self.pool)
-            .await?
-            .try_get("experiment_id")?;
-        self.jobs(experiment)
-            .await?
-            .into_iter()
-            .find(|j| j.id == job)
-            .ok_or_else(|| StoreError::NotFound(format!("no job {job}")))
+        self.job(job).await
     }
 
     /// Appends the WHERE clause of a filter over executions `e`.
