@@ -56,6 +56,11 @@ fn claim_request(worker: &str) -> ClaimRequest {
     }
 }
 
+/// Submits an experiment that must be accepted.
+async fn submit(s: &TestServer, value: Value) -> polab_api::Experiment {
+    s.submitter.submit(&spec(value)).await.expect("submitted")
+}
+
 /// Claims a job that must be there.
 async fn claim_one(s: &TestServer, worker: &str) -> polab_api::Claim {
     let answer = s.worker.claim(&claim_request(worker)).await.expect("claim");
@@ -78,15 +83,15 @@ fn epoch_points(epochs: std::ops::Range<i64>) -> Vec<Point> {
 async fn an_experiment_expands_into_jobs_and_bad_specs_store_nothing() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        let e = s
-            .submitter
-            .submit(&spec(json!({
+        let e = submit(
+            &s,
+            json!({
                 "name": "canon", "tags": ["thesis"], "seeds": [1, 2, 3],
                 "config": {"env": "POCanon16-v0", "steps": 100},
                 "grid": {"agent.cost_limit": [10, 20]},
-            })))
-            .await
-            .expect("submitted");
+            }),
+        )
+        .await;
         assert_eq!(e.jobs.queued, 6, "{dialect:?}");
         let jobs = s.anonymous.jobs(e.id).await.expect("jobs");
         assert_eq!(jobs.len(), 6);
@@ -135,13 +140,11 @@ async fn eight_workers_racing_for_200_jobs_run_each_exactly_once() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
         let seeds: Vec<u64> = (0..200).collect();
-        let e = s
-            .submitter
-            .submit(&spec(
-                json!({"name": "race", "config": {"env": "A"}, "seeds": seeds}),
-            ))
-            .await
-            .expect("submitted");
+        let e = submit(
+            &s,
+            json!({"name": "race", "config": {"env": "A"}, "seeds": seeds}),
+        )
+        .await;
         let mut workers = Vec::new();
         for w in 0..8 {
             let client = s.worker.clone();
@@ -200,13 +203,11 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
     };
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, settings()).await;
-        let e = s
-            .submitter
-            .submit(&spec(
-                json!({"name": "lease", "config": {"env": "A"}, "max_attempts": 2}),
-            ))
-            .await
-            .expect("submitted");
+        let e = submit(
+            &s,
+            json!({"name": "lease", "config": {"env": "A"}, "max_attempts": 2}),
+        )
+        .await;
         let first = claim_one(&s, "a").await;
         let beat = Heartbeat {
             attempt: first.attempt,
@@ -316,13 +317,11 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
         );
 
         // With max_attempts expiries a job fails for good.
-        let e = s
-            .submitter
-            .submit(&spec(
-                json!({"name": "flaky", "config": {"env": "A"}, "max_attempts": 1}),
-            ))
-            .await
-            .expect("submitted");
+        let e = submit(
+            &s,
+            json!({"name": "flaky", "config": {"env": "A"}, "max_attempts": 1}),
+        )
+        .await;
         claim_one(&s, "c").await;
         tokio::time::sleep(Duration::from_millis(1200)).await;
         assert!(
@@ -343,10 +342,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
 async fn a_resent_batch_is_stored_once() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        s.submitter
-            .submit(&spec(json!({"name": "resend", "config": {"env": "A"}})))
-            .await
-            .expect("submitted");
+        submit(&s, json!({"name": "resend", "config": {"env": "A"}})).await;
         let claim = claim_one(&s, "a").await;
         let batch = Batch {
             attempt: claim.attempt,
@@ -438,7 +434,7 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
         let url = |path: &str| format!("{}{path}", s.url());
         let post = reqwest::Method::POST;
         let get = reqwest::Method::GET;
-        let submit = url("/api/experiments");
+        let experiments = url("/api/experiments");
         let huge = format!(
             r#"{{"name": "big", "config": {{"env": "A"}}, "tags": ["{}"]}}"#,
             "x".repeat(100 << 10)
@@ -452,13 +448,13 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
             StatusCode,
         );
         let cases: Vec<Case> = vec![
-            (post.clone(), submit.clone(), Some(&token), Some("{not json".into()), StatusCode::BAD_REQUEST),
-            (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": 3}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
-            (post.clone(), submit.clone(), Some(&token), Some(r#"{"name": "x", "colour": 1}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
-            (post.clone(), submit.clone(), Some(&token), Some(huge), StatusCode::PAYLOAD_TOO_LARGE),
-            (post.clone(), submit.clone(), None, Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
-            (post.clone(), submit.clone(), Some("polab_wrong"), Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
-            (post.clone(), submit.clone(), Some(&worker), Some(r#"{"name": "x"}"#.into()), StatusCode::FORBIDDEN),
+            (post.clone(), experiments.clone(), Some(&token), Some("{not json".into()), StatusCode::BAD_REQUEST),
+            (post.clone(), experiments.clone(), Some(&token), Some(r#"{"name": 3}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
+            (post.clone(), experiments.clone(), Some(&token), Some(r#"{"name": "x", "colour": 1}"#.into()), StatusCode::UNPROCESSABLE_ENTITY),
+            (post.clone(), experiments.clone(), Some(&token), Some(huge), StatusCode::PAYLOAD_TOO_LARGE),
+            (post.clone(), experiments.clone(), None, Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
+            (post.clone(), experiments.clone(), Some("polab_wrong"), Some(r#"{"name": "x"}"#.into()), StatusCode::UNAUTHORIZED),
+            (post.clone(), experiments.clone(), Some(&worker), Some(r#"{"name": "x"}"#.into()), StatusCode::FORBIDDEN),
             (post.clone(), url("/api/jobs/claim"), None, Some(r#"{"worker": "a", "version": "v"}"#.into()), StatusCode::UNAUTHORIZED),
             (post.clone(), url("/api/jobs/12345/heartbeat"), Some(&worker), Some(r#"{"attempt": 1}"#.into()), StatusCode::CONFLICT),
             (post.clone(), url("/api/jobs/abc/heartbeat"), Some(&worker), Some(r#"{"attempt": 1}"#.into()), StatusCode::BAD_REQUEST),
@@ -480,10 +476,7 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
             );
         }
         // JSON cannot carry NaN; the store refuses non-finite values from any other caller.
-        s.submitter
-            .submit(&spec(json!({"name": "nan", "config": {"env": "A"}})))
-            .await
-            .expect("submitted");
+        submit(&s, json!({"name": "nan", "config": {"env": "A"}})).await;
         let claim = claim_one(&s, "a").await;
         let mut points = epoch_points(0..3);
         points[2].value = f64::NAN;
@@ -517,21 +510,22 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
 async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        let canon = s
-            .submitter
-            .submit(&spec(json!({
+        let canon = submit(
+            &s,
+            json!({
                 "name": "canon", "tags": ["thesis"], "seeds": [1, 2],
                 "config": {"env": "POCanon16-v0", "agent": {"cost_limit": 20.0}},
                 "grid": {"agent.encoder.kind": ["mlp", "gru"]},
-            })))
-            .await
-            .expect("submitted");
-        s.submitter
-            .submit(&spec(json!({
+            }),
+        )
+        .await;
+        submit(
+            &s,
+            json!({
                 "name": "sail", "config": {"env": "POSail20-v0"}, "seeds": [1, 2, 3],
-            })))
-            .await
-            .expect("submitted");
+            }),
+        )
+        .await;
         let mut ran = BTreeMap::new();
         while let Some(claim) = s
             .worker
@@ -651,13 +645,11 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
 async fn cancel_stops_queued_jobs_and_reaches_running_ones_by_heartbeat() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        let e = s
-            .submitter
-            .submit(&spec(
-                json!({"name": "c", "config": {"env": "A"}, "seeds": [1, 2, 3]}),
-            ))
-            .await
-            .expect("submitted");
+        let e = submit(
+            &s,
+            json!({"name": "c", "config": {"env": "A"}, "seeds": [1, 2, 3]}),
+        )
+        .await;
         let claim = claim_one(&s, "a").await;
         let after = s.submitter.cancel(e.id).await.expect("cancelled");
         assert_eq!(
@@ -709,10 +701,10 @@ async fn cancel_stops_queued_jobs_and_reaches_running_ones_by_heartbeat() {
 async fn a_pinned_job_goes_only_to_a_worker_of_its_version_and_image() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        s.submitter
-            .submit(&spec(json!({"name": "pinned", "config": {"env": "A"}, "version": "abc123", "image": "ghcr.io/polab/worker:abc123"})))
-            .await
-            .expect("submitted");
+        submit(
+            &s,
+            json!({"name": "pinned", "config": {"env": "A"}, "version": "abc123", "image": "ghcr.io/polab/worker:abc123"}),
+        ).await;
         let worker = |version: &str, image: Option<&str>| ClaimRequest {
             worker: "w".into(),
             version: version.into(),
@@ -797,13 +789,14 @@ async fn aggregation_collapses_seeds_and_downsamples_in_the_store() {
     use polab_api::{Aggregation, XAxis};
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        s.submitter
-            .submit(&spec(json!({
+        submit(
+            &s,
+            json!({
                 "name": "agg", "seeds": [1, 2, 3], "config": {"env": "A"},
                 "grid": {"agent.cost_limit": [10, 20]},
-            })))
-            .await
-            .expect("submitted");
+            }),
+        )
+        .await;
         // Seed 3's runs are one epoch short; values encode the cost limit, seed and epoch.
         while let Some(claim) = s
             .worker
