@@ -7,9 +7,10 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::{
-    Aggregation, Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution,
-    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, GroupSeries, Health,
-    Heartbeat, HeartbeatResponse, Job, NewToken, Page, RunEvent, Series, TokenRequest,
+    Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
+    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, Format, GroupSeries,
+    Health, Heartbeat, HeartbeatResponse, Job, NewToken, Page, RunEvent, Series, SummaryTable,
+    TableRequest, TokenRequest,
 };
 
 /// Why a call failed.
@@ -89,15 +90,33 @@ impl Client {
         }
     }
 
-    async fn send<T: DeserializeOwned>(builder: RequestBuilder) -> Result<T, ClientError> {
+    /// The answer if it is a success, else the server's error.
+    async fn answer(builder: RequestBuilder) -> Result<reqwest::Response, ClientError> {
         let response = builder.send().await.map_err(ClientError::Unreachable)?;
         let status = response.status();
         if status.is_success() {
-            return response.json().await.map_err(ClientError::Decode);
+            return Ok(response);
         }
         let text = response.text().await.map_err(ClientError::Unreachable)?;
         let message = serde_json::from_str::<ErrorBody>(&text).map_or(text, |body| body.error);
         Err(ClientError::Status { status, message })
+    }
+
+    async fn send<T: DeserializeOwned>(builder: RequestBuilder) -> Result<T, ClientError> {
+        Self::answer(builder)
+            .await?
+            .json()
+            .await
+            .map_err(ClientError::Decode)
+    }
+
+    /// A rendered answer (SVG, LaTeX, CSV) as text.
+    async fn text(&self, path: &str, query: &[(String, String)]) -> Result<String, ClientError> {
+        Self::answer(self.request(reqwest::Method::GET, path).query(query))
+            .await?
+            .text()
+            .await
+            .map_err(ClientError::Decode)
     }
 
     async fn get<T: DeserializeOwned>(&self, path: &str) -> Result<T, ClientError> {
@@ -191,6 +210,57 @@ impl Client {
         Self::send(
             self.request(reqwest::Method::GET, "/api/aggregate")
                 .query(&query),
+        )
+        .await
+    }
+
+    /// `GET /api/chart`: a chart of the filtered executions, rendered as `format` (SVG, a
+    /// pgfplots figure or CSV).
+    pub async fn chart(
+        &self,
+        filter: &ExecutionFilter,
+        chart: &Chart,
+        format: Format,
+    ) -> Result<String, ClientError> {
+        let mut query = filter.to_query();
+        query.extend(chart.to_query());
+        query.push(("format".into(), format.as_str().into()));
+        self.text("/api/chart", &query).await
+    }
+
+    /// `GET /api/table`: the summary table of the filtered executions.
+    pub async fn table(
+        &self,
+        filter: &ExecutionFilter,
+        request: &TableRequest,
+    ) -> Result<SummaryTable, ClientError> {
+        let mut query = filter.to_query();
+        query.extend(request.to_query());
+        Self::send(
+            self.request(reqwest::Method::GET, "/api/table")
+                .query(&query),
+        )
+        .await
+    }
+
+    /// `GET /api/table` rendered as `format` (a booktabs table or CSV).
+    pub async fn table_text(
+        &self,
+        filter: &ExecutionFilter,
+        request: &TableRequest,
+        format: Format,
+    ) -> Result<String, ClientError> {
+        let mut query = filter.to_query();
+        query.extend(request.to_query());
+        query.push(("format".into(), format.as_str().into()));
+        self.text("/api/table", &query).await
+    }
+
+    /// `GET /api/metrics`: the metric names the filtered executions hold.
+    pub async fn metrics(&self, filter: &ExecutionFilter) -> Result<Vec<String>, ClientError> {
+        Self::send(
+            self.request(reqwest::Method::GET, "/api/metrics")
+                .query(&filter.to_query()),
         )
         .await
     }

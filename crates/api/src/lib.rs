@@ -15,7 +15,7 @@ mod client;
 mod spec;
 
 pub use client::{Client, ClientError};
-pub use spec::{ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
+pub use spec::{COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
 
 /// The header-free error body of every 4xx and 5xx answer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -129,6 +129,20 @@ macro_rules! text_enum {
             }
         }
     };
+}
+
+mod report;
+
+pub use report::{
+    Band, CHART_BUCKETS, Cell, Chart, ChartStyle, Column, Format, Row, SummaryTable, TableRequest,
+};
+
+/// Comma-separated setting paths (`group_by=a,b`); empty yields none.
+fn split_paths(v: &str) -> Vec<String> {
+    v.split(',')
+        .filter(|p| !p.is_empty())
+        .map(str::to_owned)
+        .collect()
 }
 
 text_enum!(JobState { Queued => "queued", Running => "running", Succeeded => "succeeded",
@@ -486,6 +500,8 @@ pub struct Health {
 /// string.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ExecutionFilter {
+    /// Only this execution.
+    pub id: Option<i64>,
     /// Only this experiment's.
     pub experiment: Option<i64>,
     /// Only this environment id.
@@ -516,6 +532,7 @@ impl ExecutionFilter {
                 q.push((k.to_owned(), v));
             }
         };
+        put("id", self.id.map(|v| v.to_string()));
         put("experiment", self.experiment.map(|v| v.to_string()));
         put("env", self.env.clone());
         put("encoder", self.encoder.clone());
@@ -539,6 +556,7 @@ impl ExecutionFilter {
         };
         for (k, v) in pairs {
             match k.as_str() {
+                "id" => f.id = Some(int(k, v)? as i64),
                 "experiment" => f.experiment = Some(int(k, v)? as i64),
                 "env" => f.env = Some(v.clone()),
                 "encoder" => f.encoder = Some(v.clone()),
@@ -549,8 +567,7 @@ impl ExecutionFilter {
                 "offset" => f.offset = Some(int(k, v)?),
                 _ => match k.strip_prefix("param.") {
                     Some(path) if !path.is_empty() => {
-                        let value = serde_json::from_str(v).unwrap_or(Value::String(v.clone()));
-                        f.params.push((path.to_owned(), value));
+                        f.params.push((path.to_owned(), report::query_value(v)));
                     }
                     _ => return Err(format!("unknown query parameter `{k}`")),
                 },
@@ -623,7 +640,7 @@ pub struct GroupSeries {
     pub key: Map<String, Value>,
     /// Executions in the group.
     pub executions: u64,
-    /// x: the bucket's start when downsampled.
+    /// x: the smallest x of the bucket's points when downsampled.
     pub x: Vec<f64>,
     /// Mean over the executions (each execution's bucket mean first, when downsampled).
     pub mean: Vec<f64>,
@@ -676,14 +693,7 @@ impl Aggregation {
             match k.as_str() {
                 "metric" => aggregation.metric.clone_from(v),
                 "x" => aggregation.x = v.parse()?,
-                "group_by" => {
-                    aggregation.group_by = Some(
-                        v.split(',')
-                            .filter(|p| !p.is_empty())
-                            .map(str::to_owned)
-                            .collect(),
-                    );
-                }
+                "group_by" => aggregation.group_by = Some(split_paths(v)),
                 "buckets" => {
                     aggregation.buckets = Some(v.parse().map_err(|_| {
                         "query parameter `buckets` must be a positive integer".to_owned()

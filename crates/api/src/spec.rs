@@ -10,6 +10,8 @@ pub const ENV_PATH: &str = "env";
 pub const ENCODER_PATH: &str = "agent.encoder.kind";
 /// Where a configuration holds its seed.
 pub const SEED_PATH: &str = "seed";
+/// Where a configuration holds its cost limit d (null: unconstrained).
+pub const COST_LIMIT_PATH: &str = "agent.cost_limit";
 
 /// The most jobs one experiment may expand into.
 const MAX_JOBS: usize = 100_000;

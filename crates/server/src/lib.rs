@@ -21,9 +21,12 @@ use rand::RngCore;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
+pub mod chart;
 mod error;
+pub mod latex;
 mod routes;
 pub mod store;
+pub mod table;
 #[cfg(feature = "testing")]
 pub mod testing;
 

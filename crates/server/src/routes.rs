@@ -7,9 +7,10 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::{Json, Router};
 use polab_api::{
-    Aggregation, Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Execution,
-    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, GroupSeries, Health,
-    Heartbeat, HeartbeatResponse, Job, NewToken, Page, Role, RunEvent, Series, TokenRequest,
+    Aggregation, Batch, BatchResponse, COST_LIMIT_PATH, Chart, ClaimRequest, ClaimResponse,
+    ErrorBody, Execution, ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish,
+    Format, GroupSeries, Health, Heartbeat, HeartbeatResponse, Job, NewToken, Page, Role, RunEvent,
+    Series, SummaryTable, TableRequest, TokenRequest,
 };
 use serde::Deserialize;
 use tower_http::catch_panic::CatchPanicLayer;
@@ -19,7 +20,8 @@ use utoipa::{IntoParams, Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::{ApiError, AppState, hash_token};
+use crate::chart::Figure;
+use crate::{ApiError, AppState, hash_token, table};
 
 /// A JSON body whose rejections are JSON errors.
 #[derive(FromRequest)]
@@ -238,6 +240,8 @@ async fn finish(
 #[derive(Deserialize, IntoParams)]
 #[allow(dead_code)]
 struct ExecutionQuery {
+    /// Only this execution.
+    id: Option<i64>,
     /// Only this experiment's.
     experiment: Option<i64>,
     /// Only this environment id.
@@ -263,12 +267,11 @@ struct ExecutionQuery {
 async fn list_executions(
     State(state): State<AppState>,
     caller: Caller,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    query: Pairs,
 ) -> Answer<Page<Execution>> {
     caller.may_read(&state)?;
     let Query(pairs) = query?;
-    let filter = ExecutionFilter::from_query(&pairs)
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e))?;
+    let filter = ExecutionFilter::from_query(&pairs).map_err(unprocessable)?;
     Ok(Json(state.store.executions(&filter).await?))
 }
 
@@ -294,13 +297,153 @@ struct AggregateQuery {
 async fn aggregate(
     State(state): State<AppState>,
     caller: Caller,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    query: Pairs,
 ) -> Answer<Vec<GroupSeries>> {
     caller.may_read(&state)?;
     let Query(pairs) = query?;
-    let (aggregation, filter) = Aggregation::from_query(&pairs)
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e))?;
+    let (aggregation, filter) = Aggregation::from_query(&pairs).map_err(unprocessable)?;
     Ok(Json(state.store.aggregate(&filter, &aggregation).await?))
+}
+
+type Pairs = Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>;
+
+fn unprocessable(message: impl Into<String>) -> ApiError {
+    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, message)
+}
+
+/// Takes `format` out of the query: one of `allowed`, the first when absent.
+fn take_format(pairs: &mut Vec<(String, String)>, allowed: &[Format]) -> Result<Format, ApiError> {
+    let Some(k) = pairs.iter().position(|(k, _)| k == "format") else {
+        return Ok(allowed[0]);
+    };
+    let format: Format = pairs.remove(k).1.parse().map_err(unprocessable)?;
+    if !allowed.contains(&format) {
+        let names: Vec<&str> = allowed.iter().map(|f| f.as_str()).collect();
+        return Err(unprocessable(format!(
+            "this comes as {}, not {}",
+            names.join(", "),
+            format.as_str()
+        )));
+    }
+    Ok(format)
+}
+
+fn rendered(format: Format, body: String) -> Response {
+    ([(header::CONTENT_TYPE, format.media_type())], body).into_response()
+}
+
+/// The query of a chart beside its aggregation's and filter's (documentation only).
+#[derive(Deserialize, IntoParams)]
+#[allow(dead_code)]
+struct ChartQuery {
+    /// svg (default), tex (a standalone pgfplots figure) or csv.
+    format: Option<String>,
+    /// The band around each mean: std (default), minmax or none.
+    band: Option<String>,
+    /// Exponential moving average weight in [0, 1); 0 (default) draws the mean as it is.
+    smooth: Option<f64>,
+    /// Logarithmic x axis.
+    log_x: Option<bool>,
+    /// Logarithmic y axis.
+    log_y: Option<bool>,
+    /// The caption.
+    title: Option<String>,
+}
+
+/// A chart of a metric over the filtered executions, one line per group with its band
+/// (downsampled to 500 buckets unless `buckets` says otherwise); charts of a cost show the
+/// executions' cost limits as dashed lines.
+#[utoipa::path(get, path = "/api/chart", params(ChartQuery, AggregateQuery, ExecutionQuery),
+    responses((status = 200, content_type = "image/svg+xml", body = String),
+        (status = 422, body = ErrorBody)))]
+async fn chart(
+    State(state): State<AppState>,
+    caller: Caller,
+    query: Pairs,
+) -> Result<Response, ApiError> {
+    caller.may_read(&state)?;
+    let Query(mut pairs) = query?;
+    let format = take_format(&mut pairs, &[Format::Svg, Format::Tex, Format::Csv])?;
+    let (chart, filter) = Chart::from_query(&pairs).map_err(unprocessable)?;
+    let groups = state.store.aggregate(&filter, &chart.aggregation).await?;
+    let limits = if chart.aggregation.metric.rsplit('/').next() == Some("cost") {
+        let values = state.store.setting_values(&filter, COST_LIMIT_PATH).await?;
+        values
+            .iter()
+            .filter_map(serde_json::Value::as_f64)
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let figure = Figure::new(&chart, &groups, limits);
+    let body = match format {
+        Format::Tex => Ok(figure.tex()),
+        Format::Csv => figure.csv(),
+        _ => figure.svg(),
+    }
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e))?;
+    Ok(rendered(format, body))
+}
+
+/// The query of a summary table beside its filter's (documentation only).
+#[derive(Deserialize, IntoParams)]
+#[allow(dead_code)]
+struct TableQuery {
+    /// json (default), tex (a standalone booktabs table) or csv.
+    format: Option<String>,
+    /// Comma-separated setting paths to group by; absent: every varying setting but the seed.
+    group_by: Option<String>,
+    /// `baseline.PATH=VALUE`: the group the others are measured against, in percent.
+    #[param(rename = "baseline.PATH")]
+    baseline: Option<String>,
+}
+
+/// Final figures per group of the filtered executions, seeds collapsed (mean ± std): test
+/// return and cost, training return and cost, R, Z and wall time, optionally relative to a
+/// baseline group.
+#[utoipa::path(get, path = "/api/table", params(TableQuery, ExecutionQuery),
+    responses((status = 200, body = SummaryTable), (status = 422, body = ErrorBody)))]
+async fn summary_table(
+    State(state): State<AppState>,
+    caller: Caller,
+    query: Pairs,
+) -> Result<Response, ApiError> {
+    caller.may_read(&state)?;
+    let Query(mut pairs) = query?;
+    let format = take_format(&mut pairs, &[Format::Json, Format::Tex, Format::Csv])?;
+    let (request, filter) = TableRequest::from_query(&pairs).map_err(unprocessable)?;
+    let group_by = match &request.group_by {
+        Some(paths) => paths.clone(),
+        None => state.store.varying_settings(&filter).await?,
+    };
+    let groups = state
+        .store
+        .summaries(&filter, &group_by, &table::LAST, &table::MEAN)
+        .await?;
+    let summary = table::summary_table(&request, group_by, groups).map_err(unprocessable)?;
+    Ok(match format {
+        Format::Tex => rendered(format, table::tex(&summary)),
+        Format::Csv => rendered(
+            format,
+            table::csv(&summary)
+                .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e))?,
+        ),
+        _ => Json(summary).into_response(),
+    })
+}
+
+/// The metric names that the filtered executions hold.
+#[utoipa::path(get, path = "/api/metrics", params(ExecutionQuery),
+    responses((status = 200, body = Vec<String>), (status = 422, body = ErrorBody)))]
+async fn metrics(
+    State(state): State<AppState>,
+    caller: Caller,
+    query: Pairs,
+) -> Answer<Vec<String>> {
+    caller.may_read(&state)?;
+    let Query(pairs) = query?;
+    let filter = ExecutionFilter::from_query(&pairs).map_err(unprocessable)?;
+    Ok(Json(state.store.metric_names(&filter).await?))
 }
 
 /// One execution with its resolved configuration and its series.
@@ -395,6 +538,9 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(finish))
         .routes(routes!(list_executions))
         .routes(routes!(aggregate))
+        .routes(routes!(chart))
+        .routes(routes!(summary_table))
+        .routes(routes!(metrics))
         .routes(routes!(get_execution))
         .routes(routes!(execution_series))
         .routes(routes!(execution_events))
@@ -418,12 +564,38 @@ fn panicked(_: Box<dyn std::any::Any + Send + 'static>) -> Response {
     .into_response()
 }
 
-/// The application: the API, its OpenAPI document at `/api/openapi.json`, and JSON errors for
-/// everything else.
+/// The web pages (web/), embedded: plain files with no build step.
+fn page(media_type: &'static str, body: &'static str) -> axum::routing::MethodRouter<AppState> {
+    axum::routing::get(move || std::future::ready(([(header::CONTENT_TYPE, media_type)], body)))
+}
+
+/// The application: the web pages, the API, its OpenAPI document at `/api/openapi.json`, and
+/// JSON errors for everything else.
 pub fn router(state: AppState) -> Router {
     let max_body = state.settings.max_body_bytes;
     let (router, doc) = api_router().split_for_parts();
     router
+        .route(
+            "/",
+            page(
+                "text/html; charset=utf-8",
+                include_str!("../../../web/index.html"),
+            ),
+        )
+        .route(
+            "/app.js",
+            page(
+                "text/javascript; charset=utf-8",
+                include_str!("../../../web/app.js"),
+            ),
+        )
+        .route(
+            "/style.css",
+            page(
+                "text/css; charset=utf-8",
+                include_str!("../../../web/style.css"),
+            ),
+        )
         .route(
             "/api/openapi.json",
             axum::routing::get(move || std::future::ready(Json(doc.clone()))),

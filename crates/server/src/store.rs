@@ -7,6 +7,7 @@
 //! spelled out by [`Dialect`] beside each other. SQLite takes one connection: it serialises
 //! writers anyway, and one connection makes every statement atomic with no busy retries.
 
+use std::collections::BTreeMap;
 use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -67,6 +68,15 @@ impl Dialect {
     }
 }
 
+/// A group of executions and each one's summary figures, by name (see [`Store::summaries`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupFigures {
+    /// The group's values of the group-by paths.
+    pub key: Map<String, Value>,
+    /// Each execution's figures.
+    pub runs: Vec<BTreeMap<String, f64>>,
+}
+
 /// Why a store operation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -101,6 +111,14 @@ pub struct Store {
 
 /// Rows per multi-row INSERT: under both databases' limits on bound values.
 const ROWS_PER_INSERT: usize = 1000;
+
+/// Positions per row of `point_blocks` (also spelled out in its migration).
+const BLOCK: i64 = 16;
+
+/// A downsampled aggregation reads blocks instead of points once each bucket holds this many
+/// blocks of an execution on average: a block then lands in the bucket where it starts, so a
+/// point sits at most one block, a quarter of a bucket or less, from its own bucket.
+const BLOCKS_PER_BUCKET: i64 = 4;
 
 /// The time now, in Unix milliseconds.
 pub fn now_ms() -> i64 {
@@ -241,6 +259,33 @@ async fn insert_rows(
 
 fn parse<T: FromStr<Err = String>>(text: &str) -> Result<T> {
     text.parse().map_err(StoreError::Corrupt)
+}
+
+/// The order of groups: by their values path by path, numbers by value (5 before 10), null
+/// first.
+fn key_order(a: &Map<String, Value>, b: &Map<String, Value>) -> std::cmp::Ordering {
+    let rank = |v: &Value| match v {
+        Value::Null => (0, None, String::new()),
+        Value::Number(n) => (1, n.as_f64(), String::new()),
+        Value::String(s) => (2, None, s.clone()),
+        other => (3, None, other.to_string()),
+    };
+    a.values()
+        .zip(b.values())
+        .fold(std::cmp::Ordering::Equal, |order, (x, y)| {
+            order.then_with(|| {
+                let ((kx, nx, sx), (ky, ny, sy)) = (rank(x), rank(y));
+                kx.cmp(&ky)
+                    .then(nx.unwrap_or(0.0).total_cmp(&ny.unwrap_or(0.0)))
+                    .then(sx.cmp(&sy))
+            })
+        })
+}
+
+/// A group's key from its JSON array of values (see `grouped_selection`).
+fn group_key(group_by: &[String], grp: &str) -> Result<Map<String, Value>> {
+    let values: Vec<Value> = json(grp)?;
+    Ok(group_by.iter().cloned().zip(values).collect())
 }
 
 fn json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
@@ -749,6 +794,12 @@ impl Store {
         if let Some(p) = batch.points.iter().find(|p| p.name.is_empty()) {
             return Err(StoreError::Invalid(format!("point #{} has no name", p.idx)));
         }
+        if let Some(p) = batch.points.iter().find(|p| p.idx < 0) {
+            return Err(StoreError::Invalid(format!(
+                "point `{}` #{}: positions start at 0",
+                p.name, p.idx
+            )));
+        }
         if batch.seq < 0 {
             return Err(StoreError::Invalid("batch numbers start at 0".into()));
         }
@@ -788,6 +839,32 @@ impl Store {
                 .collect(),
         )
         .await?;
+        // The blocks this batch touched, rebuilt from the points now held (so that a point sent
+        // again counts once).
+        let mut spans: BTreeMap<&str, (i64, i64)> = BTreeMap::new();
+        for p in &batch.points {
+            let span = spans.entry(&p.name).or_insert((p.idx, p.idx));
+            *span = (span.0.min(p.idx), span.1.max(p.idx));
+        }
+        for (name, (first, last)) in spans {
+            sqlx::query(&format!(
+                "INSERT INTO point_blocks \
+                 (execution_id, name, block, n, total, lo, hi, idx, step, wall_time) \
+                 SELECT execution_id, name, idx / {BLOCK}, COUNT(*), SUM(value), MIN(value), \
+                 MAX(value), MIN(idx), MIN(step), MIN(wall_time) FROM points \
+                 WHERE execution_id = $1 AND name = $2 AND idx >= $3 AND idx < $4 \
+                 GROUP BY execution_id, name, idx / {BLOCK} \
+                 ON CONFLICT (execution_id, name, block) DO UPDATE SET n = excluded.n, \
+                 total = excluded.total, lo = excluded.lo, hi = excluded.hi, idx = excluded.idx, \
+                 step = excluded.step, wall_time = excluded.wall_time"
+            ))
+            .bind(execution)
+            .bind(name)
+            .bind(first / BLOCK * BLOCK)
+            .bind((last / BLOCK + 1) * BLOCK)
+            .execute(&mut *tx)
+            .await?;
+        }
         insert_rows(
             self.dialect,
             &mut tx,
@@ -847,6 +924,9 @@ impl Store {
     /// Appends the WHERE clause of a filter over executions `e`.
     fn push_conditions(conditions: &mut Sql, filter: &ExecutionFilter) {
         conditions.push(" WHERE 1 = 1");
+        if let Some(id) = filter.id {
+            conditions.push(" AND e.id = ").bind(id);
+        }
         if let Some(id) = filter.experiment {
             conditions.push(" AND e.experiment_id = ").bind(id);
         }
@@ -962,38 +1042,50 @@ impl Store {
             Some(paths) => paths.clone(),
             None => self.varying_settings(filter).await?,
         };
-        let raw_x = match aggregation.x {
-            XAxis::Step => "p.step",
-            XAxis::Index => "p.idx",
-            XAxis::WallTime => "p.wall_time",
-            XAxis::Episode => "ROW_NUMBER() OVER (PARTITION BY p.execution_id ORDER BY p.idx) - 1",
-        };
-        let mut sql = Sql::new(self.dialect, "WITH sel AS (SELECT e.id AS eid, ");
-        // The group's key: a JSON array of the canonical values, parsed back below.
-        if group_by.is_empty() {
-            sql.push("'[]'");
-        } else {
-            sql.push("'[' || ");
-            for (k, path) in group_by.iter().enumerate() {
-                if k > 0 {
-                    sql.push(" || ',' || ");
-                }
-                sql.push("COALESCE((SELECT jp.value FROM job_params jp WHERE jp.job_id = e.job_id AND jp.path = ")
-                    .bind(path.as_str())
-                    .push("), 'null')");
+        let mut sql = self.grouped_selection(filter, &group_by);
+        let use_blocks = match aggregation.buckets {
+            None => false,
+            Some(0) => return Err(StoreError::Invalid("`buckets` must be at least 1".into())),
+            Some(buckets) => {
+                let (blocks, runs) = self.block_count(filter, &aggregation.metric).await?;
+                blocks >= runs * buckets as i64 * BLOCKS_PER_BUCKET
             }
-            sql.push(" || ']'");
+        };
+        // `raw`: one row per point, or per block of points, with its x, count, sum and extremes.
+        if use_blocks {
+            let x = match aggregation.x {
+                XAxis::Step => "b.step",
+                XAxis::Index => "b.idx",
+                XAxis::WallTime => "b.wall_time",
+                XAxis::Episode => {
+                    "CAST(SUM(b.n) OVER (PARTITION BY b.execution_id ORDER BY b.block) - b.n AS BIGINT)"
+                }
+            };
+            sql.push(", raw AS (SELECT sel.grp AS grp, b.execution_id AS eid, ")
+                .push(x)
+                .push(
+                    " AS x, b.n AS n, b.total AS total, b.lo AS lo, b.hi AS hi \
+                       FROM point_blocks b JOIN sel ON b.execution_id = sel.eid WHERE b.name = ",
+                );
+        } else {
+            let x = match aggregation.x {
+                XAxis::Step => "p.step",
+                XAxis::Index => "p.idx",
+                XAxis::WallTime => "p.wall_time",
+                XAxis::Episode => {
+                    "ROW_NUMBER() OVER (PARTITION BY p.execution_id ORDER BY p.idx) - 1"
+                }
+            };
+            sql.push(", raw AS (SELECT sel.grp AS grp, p.execution_id AS eid, ")
+                .push(x)
+                .push(
+                    " AS x, 1 AS n, p.value AS total, p.value AS lo, p.value AS hi \
+                       FROM points p JOIN sel ON p.execution_id = sel.eid WHERE p.name = ",
+                );
         }
-        sql.push(" AS grp FROM executions e");
-        Self::push_conditions(&mut sql, filter);
-        sql.push("), raw AS (SELECT sel.grp AS grp, p.execution_id AS eid, ")
-            .push(raw_x)
-            .push(" AS x, p.value AS value FROM points p JOIN sel ON p.execution_id = sel.eid WHERE p.name = ")
-            .bind(aggregation.metric.as_str())
-            .push(")");
+        sql.bind(aggregation.metric.as_str()).push(")");
         let x = match aggregation.buckets {
             None => "x".to_owned(),
-            Some(0) => return Err(StoreError::Invalid("`buckets` must be at least 1".into())),
             Some(buckets) => {
                 // Equal buckets over [0, max x]; a hair wider than max / buckets so that the
                 // largest x falls in the last bucket, not one past it.
@@ -1005,16 +1097,19 @@ impl Store {
             }
         };
         sql.push(&format!(
-            ", per_run AS (SELECT grp, eid, {x} AS bx, AVG(value) AS mean, MIN(value) AS lo,              MAX(value) AS hi FROM raw GROUP BY grp, eid, bx)              SELECT grp, CAST(bx AS DOUBLE PRECISION) AS x, AVG(mean) AS mean, SUM(mean * mean) AS sq, MIN(lo) AS lo,              MAX(hi) AS hi, COUNT(*) AS n FROM per_run GROUP BY grp, bx ORDER BY grp, bx"
+            ", per_run AS (SELECT grp, eid, {x} AS bx, MIN(x) AS x0, SUM(total) / SUM(n) AS mean, \
+             MIN(lo) AS lo, MAX(hi) AS hi FROM raw GROUP BY grp, eid, bx) \
+             SELECT grp, CAST(MIN(x0) AS DOUBLE PRECISION) AS x, AVG(mean) AS mean, \
+             SUM(mean * mean) AS sq, MIN(lo) AS lo, MAX(hi) AS hi, COUNT(*) AS n \
+             FROM per_run GROUP BY grp, bx ORDER BY grp, bx"
         ));
         let mut groups: Vec<polab_api::GroupSeries> = Vec::new();
         let mut last_key = None;
         for row in sql.query().fetch_all(&self.pool).await? {
             let grp: String = row.try_get("grp")?;
             if last_key.as_ref() != Some(&grp) {
-                let values: Vec<Value> = json(&grp)?;
                 groups.push(polab_api::GroupSeries {
-                    key: group_by.iter().cloned().zip(values).collect(),
+                    key: group_key(&group_by, &grp)?,
                     ..Default::default()
                 });
                 last_key = Some(grp);
@@ -1038,7 +1133,155 @@ impl Store {
             g.count.push(n);
             g.executions = g.executions.max(n);
         }
+        groups.sort_by(|a, b| key_order(&a.key, &b.key));
         Ok(groups)
+    }
+
+    /// `WITH sel AS (...)`: the filtered executions (`eid`) with their group's key (`grp`), a
+    /// JSON array of their canonical values of the `group_by` paths.
+    fn grouped_selection(&self, filter: &ExecutionFilter, group_by: &[String]) -> Sql {
+        let mut sql = Sql::new(self.dialect, "WITH sel AS (SELECT e.id AS eid, ");
+        if group_by.is_empty() {
+            sql.push("'[]'");
+        } else {
+            sql.push("'[' || ");
+            for (k, path) in group_by.iter().enumerate() {
+                if k > 0 {
+                    sql.push(" || ',' || ");
+                }
+                sql.push("COALESCE((SELECT jp.value FROM job_params jp WHERE jp.job_id = e.job_id AND jp.path = ")
+                    .bind(path.as_str())
+                    .push("), 'null')");
+            }
+            sql.push(" || ']'");
+        }
+        sql.push(" AS grp FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        sql.push(")");
+        sql
+    }
+
+    /// The figures of a summary table for each filtered execution, by group: the last point
+    /// of each of `last`, the mean over the run of each of `mean` (keyed `NAME` both), and
+    /// `wall_time`, the wall time of the last point of `last[0]`. Groups come in key order.
+    pub async fn summaries(
+        &self,
+        filter: &ExecutionFilter,
+        group_by: &[String],
+        last: &[&str],
+        mean: &[&str],
+    ) -> Result<Vec<GroupFigures>> {
+        let names = |sql: &mut Sql, column: &str, names: &[&str]| {
+            sql.push(&format!(" AND {column} IN ("));
+            for (k, name) in names.iter().enumerate() {
+                if k > 0 {
+                    sql.push(", ");
+                }
+                sql.bind(*name);
+            }
+            sql.push(")");
+        };
+        // Every execution of the selection has a row, so that one with no figures still counts.
+        let mut sql = self.grouped_selection(filter, group_by);
+        sql.push(
+            " SELECT sel.grp AS grp, sel.eid AS eid, p.name AS name, p.value AS value, \
+                  p.wall_time AS wall_time FROM sel LEFT JOIN points p ON p.execution_id = sel.eid",
+        );
+        names(&mut sql, "p.name", last);
+        sql.push(
+            " AND p.idx = (SELECT MAX(q.idx) FROM points q \
+                  WHERE q.execution_id = p.execution_id AND q.name = p.name)",
+        );
+        sql.push(
+            " UNION ALL SELECT sel.grp, sel.eid, b.name, SUM(b.total) / SUM(b.n), 0.0 \
+                  FROM sel JOIN point_blocks b ON b.execution_id = sel.eid WHERE 1 = 1",
+        );
+        names(&mut sql, "b.name", mean);
+        sql.push(" GROUP BY sel.grp, sel.eid, b.name ORDER BY 1, 2");
+        let mut groups: Vec<GroupFigures> = Vec::new();
+        let mut last_seen: Option<(String, i64)> = None;
+        let mut last_group: Option<String> = None;
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let grp: String = row.try_get("grp")?;
+            let eid: i64 = row.try_get("eid")?;
+            if last_group.as_ref() != Some(&grp) {
+                groups.push(GroupFigures {
+                    key: group_key(group_by, &grp)?,
+                    runs: Vec::new(),
+                });
+                last_group = Some(grp.clone());
+            }
+            let runs = &mut groups
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no group".into()))?
+                .runs;
+            if last_seen != Some((grp.clone(), eid)) {
+                runs.push(BTreeMap::new());
+                last_seen = Some((grp, eid));
+            }
+            let figures = runs
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no execution".into()))?;
+            let Some(name) = row.try_get::<Option<String>, _>("name")? else {
+                continue;
+            };
+            if name == last[0] {
+                figures.insert("wall_time".into(), row.try_get("wall_time")?);
+            }
+            figures.insert(name, row.try_get("value")?);
+        }
+        groups.sort_by(|a, b| key_order(&a.key, &b.key));
+        Ok(groups)
+    }
+
+    /// The metric names that the filtered executions hold, in order.
+    pub async fn metric_names(&self, filter: &ExecutionFilter) -> Result<Vec<String>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT DISTINCT b.name AS name FROM point_blocks b \
+             WHERE b.execution_id IN (SELECT e.id FROM executions e",
+        );
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") ORDER BY b.name");
+        sql.query()
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| Ok(r.try_get("name")?))
+            .collect()
+    }
+
+    /// The values that the filtered executions' configurations hold at `path`.
+    pub async fn setting_values(&self, filter: &ExecutionFilter, path: &str) -> Result<Vec<Value>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT DISTINCT p.value AS value FROM job_params p WHERE p.path = ",
+        );
+        sql.bind(path)
+            .push(" AND p.job_id IN (SELECT e.job_id FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") ORDER BY p.value");
+        sql.query()
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| json(&r.try_get::<String, _>("value")?))
+            .collect()
+    }
+
+    /// The blocks of `metric` that the filtered executions hold, and how many executions hold
+    /// any.
+    async fn block_count(&self, filter: &ExecutionFilter, metric: &str) -> Result<(i64, i64)> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT COUNT(*) AS blocks, COUNT(DISTINCT b.execution_id) AS runs \
+             FROM point_blocks b WHERE b.name = ",
+        );
+        sql.bind(metric)
+            .push(" AND b.execution_id IN (SELECT e.id FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        let row = sql.push(")").query().fetch_one(&self.pool).await?;
+        Ok((row.try_get("blocks")?, row.try_get("runs")?))
     }
 
     /// One execution with its configuration and the series it holds.
@@ -1052,7 +1295,8 @@ impl Store {
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("no execution {id}")))?;
         let series = sqlx::query(
-            "SELECT name, COUNT(*) AS n FROM points WHERE execution_id = $1 GROUP BY name ORDER BY name",
+            "SELECT name, CAST(SUM(n) AS BIGINT) AS n FROM point_blocks WHERE execution_id = $1 \
+             GROUP BY name ORDER BY name",
         )
         .bind(id)
         .fetch_all(&self.pool)

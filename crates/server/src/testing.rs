@@ -4,7 +4,10 @@
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use polab_api::{Client, Role};
+use std::sync::Arc;
+
+use polab_api::{ClaimRequest, Client, ExperimentSpec, Role, set_path};
+use serde_json::{Value, json};
 use sqlx::Connection;
 
 use crate::{AppState, Dialect, Resolver, Settings, Store};
@@ -135,4 +138,50 @@ pub async fn serve(url: &str, settings: Settings, resolve: Resolver) -> TestServ
         resolve,
     )
     .await
+}
+
+/// Accepts the few settings these tests use, fills in the encoder's default, names an unknown
+/// field: the shape of the agents' real check, which the runner's tests exercise.
+pub fn resolver() -> Resolver {
+    Arc::new(|mut config: Value| {
+        let table = config.as_object().ok_or("not a table")?;
+        if let Some(key) = table
+            .keys()
+            .find(|k| !["env", "seed", "steps", "agent"].contains(&k.as_str()))
+        {
+            return Err(format!("unknown field `{key}`"));
+        }
+        if table.get("env").and_then(Value::as_str) == Some("NoSuchEnv-v0") {
+            return Err("unknown environment id `NoSuchEnv-v0`".into());
+        }
+        if config.pointer("/agent/encoder/kind").is_none() {
+            set_path(&mut config, "agent.encoder.kind", json!("mlp"))?;
+        }
+        Ok(config)
+    })
+}
+
+/// An experiment spec that must parse.
+pub fn spec(value: Value) -> ExperimentSpec {
+    serde_json::from_value(value).expect("a valid spec")
+}
+
+/// A server over a new database on `dialect`, with the tests' resolver.
+pub async fn server(dialect: Dialect, settings: Settings) -> (TestServer, TestDatabase) {
+    let db = database(dialect).await;
+    (serve(&db.url, settings, resolver()).await, db)
+}
+
+/// A claim by `worker` of the tests' version.
+pub fn claim_request(worker: &str) -> ClaimRequest {
+    ClaimRequest {
+        worker: worker.into(),
+        version: "test".into(),
+        image: None,
+    }
+}
+
+/// Submits an experiment that must be accepted.
+pub async fn submit(s: &TestServer, value: Value) -> polab_api::Experiment {
+    s.submitter.submit(&spec(value)).await.expect("submitted")
 }

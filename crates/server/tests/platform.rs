@@ -3,63 +3,16 @@
 //! OpenAPI document. Workers here are scripted clients; real training is tested by the runner.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::Arc;
 use std::time::Duration;
 
 use polab_api::{
-    Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, ExperimentSpec, Finish,
-    Heartbeat, JobState, Outcome, Point, set_path,
+    Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, Finish, Heartbeat, JobState,
+    Outcome, Point,
 };
-use polab_server::testing::{DIALECTS, TestServer, database, serve};
-use polab_server::{Dialect, Resolver, Settings};
+use polab_server::testing::{DIALECTS, TestServer, claim_request, server, spec, submit};
+use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
 use serde_json::{Value, json};
-
-/// Accepts the few settings these tests use, fills in the encoder's default, names an unknown
-/// field: the shape of the agents' real check, which the runner's tests exercise.
-fn resolver() -> Resolver {
-    Arc::new(|mut config: Value| {
-        let table = config.as_object().ok_or("not a table")?;
-        if let Some(key) = table
-            .keys()
-            .find(|k| !["env", "seed", "steps", "agent"].contains(&k.as_str()))
-        {
-            return Err(format!("unknown field `{key}`"));
-        }
-        if table.get("env").and_then(Value::as_str) == Some("NoSuchEnv-v0") {
-            return Err("unknown environment id `NoSuchEnv-v0`".into());
-        }
-        if config.pointer("/agent/encoder/kind").is_none() {
-            set_path(&mut config, "agent.encoder.kind", json!("mlp"))?;
-        }
-        Ok(config)
-    })
-}
-
-fn spec(value: Value) -> ExperimentSpec {
-    serde_json::from_value(value).expect("a valid spec")
-}
-
-async fn server(
-    dialect: Dialect,
-    settings: Settings,
-) -> (TestServer, polab_server::testing::TestDatabase) {
-    let db = database(dialect).await;
-    (serve(&db.url, settings, resolver()).await, db)
-}
-
-fn claim_request(worker: &str) -> ClaimRequest {
-    ClaimRequest {
-        worker: worker.into(),
-        version: "test".into(),
-        image: None,
-    }
-}
-
-/// Submits an experiment that must be accepted.
-async fn submit(s: &TestServer, value: Value) -> polab_api::Experiment {
-    s.submitter.submit(&spec(value)).await.expect("submitted")
-}
 
 /// Claims a job that must be there.
 async fn claim_one(s: &TestServer, worker: &str) -> polab_api::Claim {
@@ -769,7 +722,7 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         serde_json::to_value(polab_server::openapi()).expect("json")
     );
     let paths = doc["paths"].as_object().expect("paths");
-    assert_eq!(paths.len(), 15, "{:?}", paths.keys().collect::<Vec<_>>());
+    assert_eq!(paths.len(), 18, "{:?}", paths.keys().collect::<Vec<_>>());
     for (path, item) in paths {
         for method in item.as_object().expect("methods").keys() {
             let url = format!("{}{}", s.url(), path.replace("{id}", "1"));
@@ -951,5 +904,133 @@ async fn aggregation_collapses_seeds_and_downsamples_in_the_store() {
             bad.expect_err("refused").status(),
             Some(StatusCode::UNPROCESSABLE_ENTITY)
         );
+    }
+}
+
+/// What a downsampled aggregation over blocks should give: each block of 16 positions lands in
+/// the bucket of its first x, buckets being equal over [0, the largest block start], each
+/// bucket's x its first block's.
+fn expected_from_blocks(
+    runs: &[Vec<f64>],
+    block_x: impl Fn(usize) -> f64,
+    buckets: f64,
+) -> Vec<[f64; 5]> {
+    let blocks = runs[0].len() / 16;
+    let width = block_x(blocks - 1) * 1.000001 / buckets;
+    let mut per_bucket: BTreeMap<u64, Vec<(f64, f64, f64)>> = BTreeMap::new();
+    let mut first_x: BTreeMap<u64, f64> = BTreeMap::new();
+    for j in (0..blocks).rev() {
+        first_x.insert((block_x(j) / width).floor() as u64, block_x(j));
+    }
+    for values in runs {
+        let mut run: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for (j, block) in values.chunks(16).enumerate() {
+            run.entry((block_x(j) / width).floor() as u64)
+                .or_default()
+                .extend(block);
+        }
+        for (b, v) in run {
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let (lo, hi) = v
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+            per_bucket.entry(b).or_default().push((mean, lo, hi));
+        }
+    }
+    per_bucket
+        .into_iter()
+        .map(|(b, runs)| {
+            let n = runs.len() as f64;
+            let mean = runs.iter().map(|r| r.0).sum::<f64>() / n;
+            let var = runs.iter().map(|r| (r.0 - mean).powi(2)).sum::<f64>() / (n - 1.0);
+            let lo = runs.iter().map(|r| r.1).fold(f64::MAX, f64::min);
+            let hi = runs.iter().map(|r| r.2).fold(f64::MIN, f64::max);
+            [first_x[&b], mean, var.sqrt(), lo, hi]
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn long_series_aggregate_from_blocks_each_point_counted_once() {
+    use polab_api::{Aggregation, XAxis};
+    const POINTS: usize = 3200;
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        submit(
+            &s,
+            json!({"name": "long", "seeds": [1, 2], "config": {"env": "A"}}),
+        )
+        .await;
+        let mut runs = Vec::new();
+        while let Some(claim) = s
+            .worker
+            .claim(&claim_request("a"))
+            .await
+            .expect("claim")
+            .claim
+        {
+            let seed = claim.config["seed"].as_f64().expect("a seed");
+            let values: Vec<f64> = (0..POINTS)
+                .map(|i| ((i * 7919) % 1000) as f64 * seed)
+                .collect();
+            let point = |i: usize, value: f64| Point {
+                name: "episode/return".into(),
+                idx: i as i64,
+                step: 2 * i as i64,
+                wall_time: i as f64,
+                value,
+            };
+            // Batches of 500 that overlap by 100 positions, the overlap with other values: a
+            // point already held keeps its first value and counts once in its block.
+            for (seq, start) in (0..POINTS).step_by(400).enumerate() {
+                let points = (start..(start + 500).min(POINTS))
+                    .map(|i| {
+                        point(
+                            i,
+                            if i < start + 100 && start > 0 {
+                                1e6
+                            } else {
+                                values[i]
+                            },
+                        )
+                    })
+                    .collect();
+                let batch = Batch {
+                    attempt: claim.attempt,
+                    seq: seq as i64,
+                    points,
+                    events: vec![],
+                };
+                s.worker.upload(claim.job_id, &batch).await.expect("upload");
+            }
+            runs.push(values);
+        }
+        let all = ExecutionFilter::default();
+        for (x, block_x) in [
+            (XAxis::Step, (|j| 32.0 * j as f64) as fn(usize) -> f64),
+            (XAxis::Episode, |j| 16.0 * j as f64),
+        ] {
+            let chart = Aggregation {
+                metric: "episode/return".into(),
+                x,
+                group_by: Some(vec![]),
+                buckets: Some(20),
+            };
+            let got = &s
+                .anonymous
+                .aggregate(&all, &chart)
+                .await
+                .expect("aggregate")[0];
+            let expected = expected_from_blocks(&runs, block_x, 20.0);
+            assert_eq!(got.x.len(), expected.len(), "{dialect:?} {x:?}");
+            for (k, e) in expected.iter().enumerate() {
+                let g = [got.x[k], got.mean[k], got.std[k], got.min[k], got.max[k]];
+                assert!(
+                    g.iter().zip(e).all(|(a, b)| (a - b).abs() < 1e-6),
+                    "{dialect:?} {x:?} bucket {k}: got {g:?}, expected {e:?}"
+                );
+                assert_eq!(got.count[k], 2);
+            }
+        }
     }
 }

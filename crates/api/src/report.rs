@@ -1,0 +1,293 @@
+//! What the results service draws and tabulates: a chart's style and format, and the summary
+//! table of groups of executions.
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+use utoipa::ToSchema;
+
+use crate::{Aggregation, ExecutionFilter};
+
+/// The band drawn around each group's mean.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Band {
+    /// Mean ± one sample standard deviation over the group's executions.
+    #[default]
+    Std,
+    /// From the smallest to the largest value of any execution.
+    MinMax,
+    /// No band.
+    None,
+}
+
+text_enum!(Band { Std => "std", MinMax => "minmax", None => "none" });
+
+/// What a chart or table is rendered as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// JSON (tables only).
+    Json,
+    /// SVG (charts only).
+    Svg,
+    /// LaTeX: a standalone pgfplots figure, or a booktabs table.
+    Tex,
+    /// CSV of the same data.
+    Csv,
+}
+
+text_enum!(Format { Json => "json", Svg => "svg", Tex => "tex", Csv => "csv" });
+
+impl Format {
+    /// The media type of an answer in this format.
+    pub fn media_type(self) -> &'static str {
+        match self {
+            Self::Json => "application/json",
+            Self::Svg => "image/svg+xml",
+            Self::Tex => "application/x-tex; charset=utf-8",
+            Self::Csv => "text/csv; charset=utf-8",
+        }
+    }
+}
+
+/// How a chart draws its groups.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChartStyle {
+    /// The band around each group's mean.
+    pub band: Band,
+    /// Weight of the exponential moving average drawn instead of the raw mean, in [0, 1);
+    /// 0 draws the mean as it is.
+    pub smooth: f64,
+    /// A logarithmic x axis (points at x <= 0 are left out).
+    pub log_x: bool,
+    /// A logarithmic y axis (points at y <= 0 are left out).
+    pub log_y: bool,
+    /// The caption; none when absent.
+    pub title: Option<String>,
+}
+
+impl Default for ChartStyle {
+    fn default() -> Self {
+        Self {
+            band: Band::Std,
+            smooth: 0.0,
+            log_x: false,
+            log_y: false,
+            title: None,
+        }
+    }
+}
+
+/// A chart: the aggregation it draws and how.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chart {
+    /// The series, grouping and downsampling.
+    pub aggregation: Aggregation,
+    /// How it is drawn.
+    pub style: ChartStyle,
+}
+
+/// Buckets of a chart that does not say: about one per horizontal pixel of the SVG.
+pub const CHART_BUCKETS: u64 = 500;
+
+fn flag(k: &str, v: &str) -> Result<bool, String> {
+    match v {
+        "true" | "1" | "on" => Ok(true),
+        "false" | "0" | "off" | "" => Ok(false),
+        _ => Err(format!("query parameter `{k}` must be true or false")),
+    }
+}
+
+impl Chart {
+    /// The chart as query pairs (beside the filter's).
+    pub fn to_query(&self) -> Vec<(String, String)> {
+        let mut q = self.aggregation.to_query();
+        q.push(("band".into(), self.style.band.as_str().into()));
+        if self.style.smooth > 0.0 {
+            q.push(("smooth".into(), self.style.smooth.to_string()));
+        }
+        if self.style.log_x {
+            q.push(("log_x".into(), "true".into()));
+        }
+        if self.style.log_y {
+            q.push(("log_y".into(), "true".into()));
+        }
+        if let Some(title) = &self.style.title {
+            q.push(("title".into(), title.clone()));
+        }
+        q
+    }
+
+    /// Splits query pairs into a chart and the filter of its executions; downsampled to
+    /// [`CHART_BUCKETS`] unless `buckets` says otherwise.
+    pub fn from_query(pairs: &[(String, String)]) -> Result<(Self, ExecutionFilter), String> {
+        let mut style = ChartStyle::default();
+        let mut rest = Vec::new();
+        for (k, v) in pairs {
+            match k.as_str() {
+                "band" => style.band = v.parse()?,
+                "smooth" => {
+                    style.smooth = v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|w| (0.0..1.0).contains(w))
+                        .ok_or("query parameter `smooth` must be a number in [0, 1)")?;
+                }
+                "log_x" => style.log_x = flag(k, v)?,
+                "log_y" => style.log_y = flag(k, v)?,
+                "title" => style.title = Some(v.clone()).filter(|t| !t.is_empty()),
+                _ => rest.push((k.clone(), v.clone())),
+            }
+        }
+        let (mut aggregation, filter) = Aggregation::from_query(&rest)?;
+        aggregation.buckets.get_or_insert(CHART_BUCKETS);
+        Ok((Self { aggregation, style }, filter))
+    }
+}
+
+/// A summary table: which groups, and which group the others are measured against.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TableRequest {
+    /// Dotted setting paths to group by; `None`: every varying setting but the seed.
+    pub group_by: Option<Vec<String>>,
+    /// The baseline group's values of some group-by paths (`baseline.PATH=VALUE`); empty: no
+    /// relative figures.
+    pub baseline: Vec<(String, Value)>,
+}
+
+/// Parses a query value as JSON, or else takes it as a string (`gru` for `"gru"`).
+pub(crate) fn query_value(v: &str) -> Value {
+    serde_json::from_str(v).unwrap_or(Value::String(v.to_owned()))
+}
+
+impl TableRequest {
+    /// The request as query pairs (beside the filter's).
+    pub fn to_query(&self) -> Vec<(String, String)> {
+        let mut q = Vec::new();
+        if let Some(paths) = &self.group_by {
+            q.push(("group_by".to_owned(), paths.join(",")));
+        }
+        for (path, value) in &self.baseline {
+            q.push((format!("baseline.{path}"), value.to_string()));
+        }
+        q
+    }
+
+    /// Splits query pairs into a table request and the filter of its executions.
+    pub fn from_query(pairs: &[(String, String)]) -> Result<(Self, ExecutionFilter), String> {
+        let mut request = Self::default();
+        let mut rest = Vec::new();
+        for (k, v) in pairs {
+            if k == "group_by" {
+                request.group_by = Some(crate::split_paths(v));
+            } else if let Some(path) = k.strip_prefix("baseline.").filter(|p| !p.is_empty()) {
+                request.baseline.push((path.to_owned(), query_value(v)));
+            } else {
+                rest.push((k.clone(), v.clone()));
+            }
+        }
+        Ok((request, ExecutionFilter::from_query(&rest)?))
+    }
+}
+
+/// A column of a summary table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Column {
+    /// What it summarises, such as `test/return`.
+    pub key: String,
+    /// Its heading.
+    pub label: String,
+}
+
+/// A group's figure in one column, over its executions.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Cell {
+    /// Mean over the executions that have the figure; none if none has.
+    pub mean: Option<f64>,
+    /// Sample standard deviation (n - 1); 0 where n = 1.
+    pub std: Option<f64>,
+    /// Executions that have the figure.
+    pub n: u64,
+    /// The mean relative to the baseline group's, in percent: `100 (mean - base) / |base|`.
+    pub relative: Option<f64>,
+}
+
+/// One group of a summary table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Row {
+    /// The group's values of the group-by paths.
+    #[schema(value_type = Object)]
+    pub key: Map<String, Value>,
+    /// Executions in the group.
+    pub executions: u64,
+    /// Whether this is the baseline group.
+    pub baseline: bool,
+    /// One cell per column.
+    pub cells: Vec<Cell>,
+}
+
+/// Final figures per group of executions, seeds collapsed: mean ± std over the seeds, as the
+/// thesis's tables 7.1 and 7.2.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SummaryTable {
+    /// The paths the rows are grouped by.
+    pub group_by: Vec<String>,
+    /// The columns.
+    pub columns: Vec<Column>,
+    /// The groups, ordered by key.
+    pub rows: Vec<Row>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn charts_and_tables_round_trip_through_the_query() {
+        let chart = Chart {
+            aggregation: Aggregation {
+                metric: "test/cost".into(),
+                group_by: Some(vec!["agent.cost_limit".into()]),
+                buckets: Some(100),
+                ..Default::default()
+            },
+            style: ChartStyle {
+                band: Band::MinMax,
+                smooth: 0.6,
+                log_y: true,
+                title: Some("Canon".into()),
+                ..Default::default()
+            },
+        };
+        let mut q = chart.to_query();
+        q.push(("env".into(), "POCanon16-v0".into()));
+        let (back, filter) = Chart::from_query(&q).expect("parses");
+        assert_eq!(back, chart);
+        assert_eq!(filter.env.as_deref(), Some("POCanon16-v0"));
+        let bare = [("metric".to_owned(), "alpha".to_owned())];
+        let (bare, _) = Chart::from_query(&bare).expect("parses");
+        assert_eq!(bare.aggregation.buckets, Some(CHART_BUCKETS));
+        for bad in [
+            ("smooth", "1"),
+            ("smooth", "-0.1"),
+            ("band", "wide"),
+            ("log_y", "maybe"),
+        ] {
+            let q = [
+                ("metric".to_owned(), "alpha".to_owned()),
+                (bad.0.to_owned(), bad.1.to_owned()),
+            ];
+            assert!(Chart::from_query(&q).is_err(), "{bad:?} refused");
+        }
+
+        let table = TableRequest {
+            group_by: Some(vec!["agent.encoder.kind".into()]),
+            baseline: vec![("agent.encoder.kind".into(), Value::from("mlp"))],
+        };
+        let (back, _) = TableRequest::from_query(&table.to_query()).expect("parses");
+        assert_eq!(back, table);
+        let bare = [("baseline.agent.encoder.kind".to_owned(), "mlp".to_owned())];
+        assert_eq!(
+            TableRequest::from_query(&bare).expect("parses").0.baseline,
+            table.baseline
+        );
+    }
+}
