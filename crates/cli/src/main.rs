@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod envs;
+mod export;
 mod platform;
 mod train;
 
@@ -46,6 +47,9 @@ enum Command {
     Health(platform::HealthArgs),
     /// Work a server's queue: claim jobs, train them, stream their metrics.
     Work(Box<platform::WorkArgs>),
+    /// Export a chart or summary table from a server as SVG, LaTeX or CSV.
+    #[command(subcommand)]
+    Export(export::ExportCommand),
 }
 
 fn main() -> ExitCode {
@@ -70,5 +74,6 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Status(args) => platform::status(args),
         Command::Health(args) => platform::health(args),
         Command::Work(args) => platform::work(*args),
+        Command::Export(command) => export::run(command),
     }
 }

@@ -26,7 +26,7 @@ pub struct ServerArgs {
 }
 
 impl ServerArgs {
-    fn client(&self) -> Client {
+    pub(crate) fn client(&self) -> Client {
         Client::new(&self.server, self.token.clone())
     }
 }
@@ -152,7 +152,7 @@ pub struct DemoArgs {
     exit_when_done: bool,
 }
 
-fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -574,6 +574,27 @@ pub fn bench_ingest(args: IngestArgs) -> anyhow::Result<()> {
             args.workers,
             args.points,
             times[2]
+        );
+        // What the web page shows: the same, drawn as an SVG chart by the server.
+        let svg = polab_api::Chart {
+            aggregation: chart,
+            style: polab_api::ChartStyle::default(),
+        };
+        let mut times = Vec::new();
+        for _ in 0..5 {
+            let started = std::time::Instant::now();
+            let drawn = worker
+                .chart(&ExecutionFilter::default(), &svg, polab_api::Format::Svg)
+                .await?;
+            times.push(started.elapsed().as_secs_f64() * 1e3);
+            anyhow::ensure!(drawn.starts_with("<svg"), "not an SVG");
+        }
+        times.sort_by(f64::total_cmp);
+        println!(
+            "{}: the SVG chart of it over HTTP in {:.1} ms (median of 5; min {:.1} ms)",
+            store.dialect().name(),
+            times[2],
+            times[0]
         );
         Ok(())
     })

@@ -417,39 +417,101 @@ fn the_demo_runs_its_queue_to_the_end() {
         4,
         "{stdout}"
     );
+
+    // The paper's figures from the demo's results, by `polab export`.
+    let (_server, url, _) = serve_sqlite(&dir.path().join("demo.db"));
+    let export = |args: &[&str]| {
+        let out = Command::new(POLAB)
+            .arg("export")
+            .args(args)
+            .args(["--server", &url, "--filter", "env=POCanon16-v0"])
+            .current_dir(dir.path())
+            .output()
+            .expect("polab export");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    export(&[
+        "chart",
+        "--metric",
+        "test/cost",
+        "--smooth",
+        "0.5",
+        "-o",
+        "cost.svg",
+    ]);
+    let svg = std::fs::read_to_string(dir.path().join("cost.svg")).expect("the SVG");
+    assert!(
+        svg.starts_with("<svg")
+            && svg.contains("agent.cost_limit=null")
+            && svg.contains("cost limit 5")
+    );
+    let csv = export(&[
+        "chart",
+        "--metric",
+        "test/return",
+        "--x",
+        "index",
+        "--format",
+        "csv",
+    ]);
+    assert!(
+        csv.starts_with("group,epoch,test/return,std_lo,std_hi,executions\n"),
+        "{csv}"
+    );
+    export(&[
+        "table",
+        "--baseline",
+        "agent.cost_limit=null",
+        "-o",
+        "table.tex",
+    ]);
+    let tex = std::fs::read_to_string(dir.path().join("table.tex")).expect("the table");
+    assert!(
+        tex.contains("\\toprule") && tex.contains("agent.cost\\_limit=5"),
+        "{tex}"
+    );
+    let json: Value = serde_json::from_str(&export(&["table", "--format", "json"])).expect("JSON");
+    assert_eq!(json["rows"].as_array().map(Vec::len), Some(2), "{json}");
+    let bad = Command::new(POLAB)
+        .args(["export", "table", "--server", &url, "--format", "svg"])
+        .output()
+        .expect("polab export");
+    assert_eq!(bad.status.code(), Some(1), "tables are not SVG");
 }
 
-#[test]
-fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
-    let dir = tempfile::tempdir().expect("dir");
+fn health(url: &str) -> std::process::Output {
+    Command::new(POLAB)
+        .arg("health")
+        .env("POLAB_SERVER", url)
+        .output()
+        .expect("polab health")
+}
+
+/// `polab serve` over the SQLite file `db` on a free port, configured through the environment
+/// as the server image configures it, once it answers its health check; and that answer.
+fn serve_sqlite(db: &Path) -> (Worker, String, String) {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .expect("a free port")
         .port();
     let url = format!("http://127.0.0.1:{port}");
-    // Configured through the environment, as the server image configures it.
-    let mut server = Worker(
+    let server = Worker(
         Command::new(POLAB)
             .arg("serve")
-            .env(
-                "POLAB_DATABASE_URL",
-                format!("sqlite://{}", dir.path().join("p.db").display()),
-            )
+            .env("POLAB_DATABASE_URL", format!("sqlite://{}", db.display()))
             .env("POLAB_BIND", format!("127.0.0.1:{port}"))
             .env("RUST_LOG", "warn")
             .spawn()
             .expect("polab serve"),
     );
-    let health = || {
-        Command::new(POLAB)
-            .arg("health")
-            .env("POLAB_SERVER", &url)
-            .output()
-            .expect("polab health")
-    };
     let started = Instant::now();
     let answer = loop {
-        let out = health();
+        let out = health(&url);
         if out.status.success() {
             break String::from_utf8_lossy(&out.stdout).into_owned();
         }
@@ -459,6 +521,13 @@ fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
         );
         std::thread::sleep(Duration::from_millis(100));
     };
+    (server, url, answer)
+}
+
+#[test]
+fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
+    let dir = tempfile::tempdir().expect("dir");
+    let (mut server, url, answer) = serve_sqlite(&dir.path().join("p.db"));
     assert!(
         answer.starts_with("ok: polab") && answer.contains("sqlite"),
         "{answer}"
@@ -469,7 +538,7 @@ fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
         "exit 0 on SIGTERM"
     );
     assert_eq!(
-        health().status.code(),
+        health(&url).status.code(),
         Some(1),
         "a server that is down fails the check"
     );

@@ -230,7 +230,10 @@ impl Figure {
             .configure_mesh()
             .x_desc(&self.x_label)
             .y_desc(&self.y_label)
-            .light_line_style(RGBColor(235, 235, 235))
+            .x_label_formatter(&tick)
+            .y_label_formatter(&tick)
+            .bold_line_style(RGBColor(225, 225, 225))
+            .light_line_style(WHITE)
             .draw()?;
         for (k, line) in self.lines.iter().enumerate() {
             let color = palette(k);
@@ -377,6 +380,16 @@ impl Figure {
     }
 }
 
+/// An axis tick's label: at most four decimals, no trailing zeros (1000, not 1000.0).
+fn tick(v: &f64) -> String {
+    let rounded = (v * 1e4).round() / 1e4;
+    if rounded.abs() >= 1e6 {
+        format!("{rounded:e}")
+    } else {
+        format!("{}", rounded + 0.0)
+    }
+}
+
 /// The k-th line's colour (Tableau 10, as matplotlib's default cycle).
 fn palette(k: usize) -> RGBColor {
     const COLOURS: [(u8, u8, u8); 10] = [
@@ -438,6 +451,20 @@ mod tests {
             },
             style,
         }
+    }
+
+    #[test]
+    fn ticks_are_short() {
+        assert_eq!(
+            [
+                tick(&1000.0),
+                tick(&0.25),
+                tick(&-0.0),
+                tick(&(1.0 / 3.0)),
+                tick(&2.5e7)
+            ],
+            ["1000", "0.25", "0", "0.3333", "2.5e7"]
+        );
     }
 
     #[test]
