@@ -2,6 +2,8 @@
 //! the training return and cost, R, Z and wall time as mean ± std over the group's executions,
 //! optionally relative to a baseline group; as JSON, a booktabs table, or CSV.
 
+use std::collections::BTreeMap;
+
 use polab_api::{Cell, Column, Row, SummaryTable, TableRequest};
 use serde_json::Value;
 
@@ -9,25 +11,49 @@ use crate::chart::group_label;
 use crate::latex;
 use crate::store::GroupFigures;
 
-/// Figures taken from each execution's last point of the series.
-pub const LAST: [&str; 4] = [
+/// Figures taken from each execution's last point of the series: the final evaluation's
+/// (`final/...`, more episodes, at the end of a run) and the last epoch's.
+pub const LAST: [&str; 9] = [
     "test/return",
     "test/cost",
     "cumulative/return",
     "cumulative/cost",
+    "final/test/return",
+    "final/test/cost",
+    "final/cumulative/return",
+    "final/cumulative/cost",
+    "final/wall_time",
 ];
 /// Figures averaged over each execution's whole series.
 pub const MEAN: [&str; 2] = ["train/return", "train/cost"];
 
-/// The columns in order: (figure, heading).
-const COLUMNS: [(&str, &str); 7] = [
-    ("test/return", "Test return"),
-    ("test/cost", "Test cost"),
-    ("train/return", "Train return (mean)"),
-    ("train/cost", "Train cost (mean)"),
-    ("cumulative/return", "R"),
-    ("cumulative/cost", "Z"),
-    ("wall_time", "Wall time (s)"),
+/// The columns in order: key, heading, and the figures that give it, the first an execution
+/// has: a finished run's final evaluation, else (a run cut short or still going) its last
+/// epoch.
+const COLUMNS: [(&str, &str, &[&str]); 7] = [
+    (
+        "test/return",
+        "Test return",
+        &["final/test/return", "test/return"],
+    ),
+    ("test/cost", "Test cost", &["final/test/cost", "test/cost"]),
+    ("train/return", "Train return (mean)", &["train/return"]),
+    ("train/cost", "Train cost (mean)", &["train/cost"]),
+    (
+        "cumulative/return",
+        "R",
+        &["final/cumulative/return", "cumulative/return"],
+    ),
+    (
+        "cumulative/cost",
+        "Z",
+        &["final/cumulative/cost", "cumulative/cost"],
+    ),
+    (
+        "wall_time",
+        "Wall time (s)",
+        &["final/wall_time", "wall_time"],
+    ),
 ];
 
 /// Whether two setting values are the same (numbers by value: 20 is 20.0).
@@ -69,12 +95,10 @@ pub fn summary_table(
         .map(|GroupFigures { key, runs }| Row {
             cells: COLUMNS
                 .iter()
-                .map(|(figure, _)| {
-                    let values: Vec<f64> = runs
-                        .iter()
-                        .filter_map(|r| r.get(*figure).copied())
-                        .collect();
-                    cell(&values)
+                .map(|(_, _, figures)| {
+                    let first =
+                        |r: &BTreeMap<String, f64>| figures.iter().find_map(|f| r.get(*f).copied());
+                    cell(&runs.iter().filter_map(first).collect::<Vec<_>>())
                 })
                 .collect(),
             executions: runs.len() as u64,
@@ -118,7 +142,7 @@ pub fn summary_table(
         group_by,
         columns: COLUMNS
             .iter()
-            .map(|(key, label)| Column {
+            .map(|(key, label, _)| Column {
                 key: (*key).to_owned(),
                 label: (*label).to_owned(),
             })
@@ -200,8 +224,6 @@ pub fn csv(table: &SummaryTable) -> Result<String, String> {
 
 #[cfg(test)]
 mod tests {
-    use std::collections::BTreeMap;
-
     use super::*;
     use serde_json::json;
 
@@ -263,6 +285,26 @@ mod tests {
                 .iter()
                 .all(|r| !r.baseline && r.cells.iter().all(|c| c.relative.is_none()))
         );
+    }
+
+    #[test]
+    fn a_finished_runs_final_evaluation_is_its_test_figure() {
+        let groups = vec![group(
+            json!({}),
+            &[
+                &[
+                    ("test/return", 10.0),
+                    ("final/test/return", 12.0),
+                    ("wall_time", 5.0),
+                    ("final/wall_time", 6.0),
+                ],
+                &[("test/return", 20.0), ("wall_time", 7.0)],
+            ],
+        )];
+        let table = summary_table(&TableRequest::default(), vec![], groups).expect("a table");
+        let cells = &table.rows[0].cells;
+        assert_eq!(cells[0].mean, Some(16.0), "12 (final) and 20 (last epoch)");
+        assert_eq!(cells[6].mean, Some(6.5));
     }
 
     #[test]
