@@ -355,7 +355,7 @@ struct ChartQuery {
 /// executions' cost limits as dashed lines.
 #[utoipa::path(get, path = "/api/chart", params(ChartQuery, AggregateQuery, ExecutionQuery),
     responses((status = 200, content_type = "image/svg+xml", body = String),
-        (status = 422, body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
 async fn chart(
     State(state): State<AppState>,
     caller: Caller,
@@ -366,6 +366,15 @@ async fn chart(
     let format = take_format(&mut pairs, &[Format::Svg, Format::Tex, Format::Csv])?;
     let (chart, filter) = Chart::from_query(&pairs).map_err(unprocessable)?;
     let groups = state.store.aggregate(&filter, &chart.aggregation).await?;
+    if groups.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!(
+                "no point of `{}` in the filtered executions (yet)",
+                chart.aggregation.metric
+            ),
+        ));
+    }
     let limits = if chart.aggregation.metric.rsplit('/').next() == Some("cost") {
         let values = state.store.setting_values(&filter, COST_LIMIT_PATH).await?;
         values

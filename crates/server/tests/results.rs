@@ -228,6 +228,12 @@ async fn charts_tables_and_metrics_over_http_on_both_stores() {
         assert!(tex.contains("agent.cost\\_limit=10 & $10"), "{tex}");
         assert!(tex.contains("\\pm 0.707$ (+88.5\\%)"), "{tex}");
 
+        let none = get(&s, "/api/chart?metric=no/such&env=POCanon16-v0").await;
+        assert_eq!(
+            none.status(),
+            StatusCode::NOT_FOUND,
+            "{dialect:?}: no points, no chart"
+        );
         for (query, why) in [
             ("/api/chart?metric=test/return&format=pdf", "unknown format"),
             (
