@@ -102,36 +102,24 @@ impl Figure {
                     Band::MinMax => (g.min.clone(), g.max.clone()),
                     Band::None => (g.mean.clone(), g.mean.clone()),
                 };
+                let (y, lo, hi) = (
+                    smooth(&g.mean, style.smooth),
+                    smooth(&lo, style.smooth),
+                    smooth(&hi, style.smooth),
+                );
+                // A log axis has no place for x <= 0 or y <= 0.
+                let kept: Vec<usize> = (0..g.x.len())
+                    .filter(|&k| (!style.log_x || g.x[k] > 0.0) && (!style.log_y || y[k] > 0.0))
+                    .collect();
+                let at = |v: &[f64]| kept.iter().map(|&k| v[k]).collect::<Vec<_>>();
                 let mut line = Line {
                     label: group_label(&g.key),
-                    x: g.x.clone(),
-                    y: smooth(&g.mean, style.smooth),
-                    lo: smooth(&lo, style.smooth),
-                    hi: smooth(&hi, style.smooth),
-                    n: g.count.clone(),
+                    x: at(&g.x),
+                    y: at(&y),
+                    lo: at(&lo),
+                    hi: at(&hi),
+                    n: kept.iter().map(|&k| g.count[k]).collect(),
                 };
-                // A log axis has no place for x <= 0 or y <= 0.
-                let keep: Vec<bool> = (0..line.x.len())
-                    .map(|k| (!style.log_x || line.x[k] > 0.0) && (!style.log_y || line.y[k] > 0.0))
-                    .collect();
-                let pick = |v: &[f64]| {
-                    v.iter()
-                        .zip(&keep)
-                        .filter(|&(_, &k)| k)
-                        .map(|(&v, _)| v)
-                        .collect::<Vec<_>>()
-                };
-                line.x = pick(&line.x);
-                line.y = pick(&line.y);
-                line.lo = pick(&line.lo);
-                line.hi = pick(&line.hi);
-                line.n = line
-                    .n
-                    .iter()
-                    .zip(&keep)
-                    .filter(|&(_, &k)| k)
-                    .map(|(&n, _)| n)
-                    .collect();
                 if style.log_y {
                     // The band's lower edge may cross zero: it stops at the line.
                     for (lo, y) in line.lo.iter_mut().zip(&line.y) {
