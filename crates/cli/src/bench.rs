@@ -1,11 +1,17 @@
 //! `polab bench agents`: the learner's speed per encoder, window length and constraint.
+//!
+//! Two timings per cell: one `Sac::update` alone (a batch sampled from a replay buffer of real
+//! transitions, the sampling untimed), and the training loop as `Trainer::run` interleaves it
+//! after pre-training: act, step the environment, store the step, sample a batch, update.
+//! `--json` prints the fields that `bench/sac_torch.py` prints for its PyTorch twin, so that
+//! `scripts/bench-agents` can compare the two.
 
 use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use polab_agents::{Backend, Dims, EncoderKind, ReplayBuffer, Sac, SacConfig};
-use polab_envs::{RandomController, Registry, Window, rollout};
+use polab_envs::{Env, RandomController, Registry, Window, rollout};
 use rand::SeedableRng;
 
 #[derive(Debug, Subcommand)]
@@ -18,15 +24,19 @@ pub enum BenchCommand {
 
 #[derive(Debug, Args)]
 pub struct AgentsArgs {
-    /// Environment whose observation and action sizes the networks get.
+    /// Environment whose observation and action sizes the networks get, and that the
+    /// training loop steps.
     #[arg(long, default_value = "POCanon16-v0")]
     env: String,
     /// Encoders to measure.
     #[arg(long, value_delimiter = ',', default_value = "mlp,lstm,gru,attention")]
     encoders: Vec<EncoderKind>,
     /// Window lengths L to measure.
-    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32")]
+    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32,40")]
     lengths: Vec<usize>,
+    /// Without (`no`) and with (`yes`) a cost limit, that is twin cost critics and sigma.
+    #[arg(long, value_delimiter = ',', default_value = "no,yes", value_parser = yes_no)]
+    constrained: Vec<bool>,
     /// Width of every hidden layer.
     #[arg(long, default_value_t = 256)]
     hidden: usize,
@@ -39,6 +49,20 @@ pub struct AgentsArgs {
     /// Timed gradient steps per cell (after 3 untimed ones).
     #[arg(long, default_value_t = 20)]
     updates: usize,
+    /// Timed steps of the training loop per cell (act, environment step, update); 0 skips it.
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// One JSON object per cell and line instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn yes_no(s: &str) -> Result<bool, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "yes" | "true" => Ok(true),
+        "no" | "false" => Ok(false),
+        _ => Err(format!("`{s}` is neither yes nor no")),
+    }
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
@@ -48,43 +72,73 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     }
 }
 
+/// What one cell measured.
+struct Cell {
+    updates_per_s: f64,
+    act_us: f64,
+    /// Training-loop steps per second; `None` when not measured.
+    steps_per_s: Option<f64>,
+}
+
+/// The state of an episode in progress: the environment and the agent's view of it.
+struct Episode {
+    env: Box<dyn Env>,
+    window: Window,
+}
+
+impl Episode {
+    /// Steps `action`, stores the transition and moves the window, starting a new episode at
+    /// the end of one, as `Trainer::run` does.
+    fn step(&mut self, action: &[f32], replay: &mut ReplayBuffer) -> anyhow::Result<()> {
+        let step = self.env.step(action)?;
+        replay.push(action, step.reward, step.cost, step.obs, step.terminated);
+        self.window.push(step.obs);
+        if step.done() {
+            let first = self.env.reset(None)?;
+            self.window.reset(first);
+            replay.start_episode(first);
+        }
+        Ok(())
+    }
+}
+
 fn agents(args: AgentsArgs) -> anyhow::Result<()> {
     let registry = Registry::standard();
     let spec = registry.spec(&args.env)?;
-    let mut env = registry.make(&spec.id)?;
+    let env = registry.make(&spec.id)?;
     let (obs, action) = (env.observation_space().dim(), env.action_space().dim());
+    let horizon = spec.max_episode_steps.unwrap_or(1000);
     let device = Backend::Cpu.device().map_err(anyhow::Error::msg)?;
-    println!(
-        "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates per cell",
-        spec.id, args.hidden, args.batch, args.updates
-    );
-    println!(
-        "{:<10} {:>4} {:>13} {:>10} {:>10} {:>12} {:>12}",
-        "encoder", "L", "constrained", "updates/s", "act (us)", "steps/s", "parameters"
-    );
+    if !args.json {
+        println!(
+            "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates and {} loop \
+             steps per cell; one thread",
+            spec.id, args.hidden, args.batch, args.updates, args.steps
+        );
+        println!(
+            "{:<10} {:>4} {:>13} {:>10} {:>10} {:>12} {:>12}",
+            "encoder", "L", "constrained", "updates/s", "act (us)", "steps/s", "parameters"
+        );
+    }
+    let mut episode = Episode {
+        env,
+        window: Window::new(1, obs),
+    };
     for &kind in &args.encoders {
         for &len in &args.lengths {
             // A replay buffer of real transitions (random policy) for these sizes.
             let mut replay = ReplayBuffer::new(len, obs, action, None);
             let mut random = RandomController::new(0);
-            let mut window = Window::new(len, obs);
-            let mut act = vec![0.0; action];
-            let first = env.reset(Some(0))?;
-            window.reset(first);
+            episode.window = Window::new(len, obs);
+            let first = episode.env.reset(Some(0))?;
+            episode.window.reset(first);
             replay.start_episode(first);
+            let mut act = vec![0.0; action];
             for _ in 0..4 * args.batch {
-                polab_envs::Controller::act(&mut random, &window, &mut act);
-                let step = env.step(&act)?;
-                replay.push(&act, step.reward, step.cost, step.obs, step.terminated);
-                let (done, next) = (step.done(), step.obs.to_vec());
-                window.push(&next);
-                if done {
-                    let first = env.reset(None)?;
-                    window.reset(first);
-                    replay.start_episode(first);
-                }
+                polab_envs::Controller::act(&mut random, &episode.window, &mut act);
+                episode.step(&act, &mut replay)?;
             }
-            for constrained in [false, true] {
+            for &constrained in &args.constrained {
                 let mut config = SacConfig {
                     batch_size: args.batch,
                     ..SacConfig::default()
@@ -97,43 +151,108 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                     len,
                     obs,
                     action,
-                    horizon: spec.max_episode_steps.unwrap_or(1000),
+                    horizon,
                 };
                 let mut sac = Sac::new(config, dims, &device, 0).map_err(anyhow::Error::msg)?;
-                let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
-                let mut time_update = || -> anyhow::Result<f64> {
-                    let batch = replay.sample(args.batch, &mut rng);
-                    let started = Instant::now();
-                    sac.update(&batch, 0, &mut rng).context("update")?;
-                    Ok(started.elapsed().as_secs_f64())
-                };
-                for _ in 0..3 {
-                    time_update()?;
-                }
-                let update_seconds: Vec<f64> = (0..args.updates)
-                    .map(|_| time_update())
-                    .collect::<anyhow::Result<_>>()?;
-                let update = rollout::Summary::of(update_seconds)
-                    .context("no updates timed")?
-                    .mean;
-                let started = Instant::now();
-                let acts = 200;
-                for _ in 0..acts {
-                    sac.act(window.as_slice(), 1, true, &mut rng);
-                }
-                let act_seconds = started.elapsed().as_secs_f64() / acts as f64;
+                // Each cell trains on its own copy, so that cells do not see each other's steps.
+                let mut replay = replay.clone();
+                let cell = measure(&args, &mut sac, &mut replay, &mut episode)?;
                 let counts = sac.param_counts();
-                println!(
-                    "{:<10} {len:>4} {:>13} {:>10.1} {:>10.0} {:>12.1} {:>12}",
-                    format!("{kind:?}").to_lowercase(),
-                    if constrained { "yes" } else { "no" },
-                    1.0 / update,
-                    act_seconds * 1e6,
-                    1.0 / (update + act_seconds),
-                    counts.actor + counts.critics + counts.cost_critics
-                );
+                let total = counts.actor + counts.critics + counts.cost_critics;
+                let name = format!("{kind:?}").to_lowercase();
+                if args.json {
+                    let line = serde_json::json!({
+                        "impl": "polab",
+                        "env": spec.id,
+                        "threads": 1,
+                        "encoder": name,
+                        "L": len,
+                        "constrained": constrained,
+                        "hidden": args.hidden,
+                        "heads": args.heads,
+                        "batch": args.batch,
+                        "obs": obs,
+                        "action": action,
+                        "horizon": horizon,
+                        "updates": args.updates,
+                        "updates_per_s": cell.updates_per_s,
+                        "act_us": cell.act_us,
+                        "steps": args.steps,
+                        "steps_per_s": cell.steps_per_s,
+                        "params": {
+                            "actor": counts.actor,
+                            "critics": counts.critics,
+                            "cost_critics": counts.cost_critics,
+                            "total": total,
+                        },
+                    });
+                    println!("{line}");
+                } else {
+                    println!(
+                        "{name:<10} {len:>4} {:>13} {:>10.1} {:>10.0} {:>12} {total:>12}",
+                        if constrained { "yes" } else { "no" },
+                        cell.updates_per_s,
+                        cell.act_us,
+                        cell.steps_per_s
+                            .map_or("-".to_owned(), |s| format!("{s:.1}")),
+                    );
+                }
             }
         }
     }
     Ok(())
+}
+
+/// Times `sac`'s updates alone, its actions alone, then the training loop.
+fn measure(
+    args: &AgentsArgs,
+    sac: &mut Sac,
+    replay: &mut ReplayBuffer,
+    episode: &mut Episode,
+) -> anyhow::Result<Cell> {
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
+    let mut time_update = |sac: &mut Sac| -> anyhow::Result<f64> {
+        let batch = replay.sample(args.batch, &mut rng);
+        let started = Instant::now();
+        sac.update(&batch, 0, &mut rng).context("update")?;
+        Ok(started.elapsed().as_secs_f64())
+    };
+    // The first updates allocate the optimisers' state: not what a long run sees.
+    for _ in 0..3 {
+        time_update(sac)?;
+    }
+    let update_seconds: Vec<f64> = (0..args.updates)
+        .map(|_| time_update(sac))
+        .collect::<anyhow::Result<_>>()?;
+    let update = rollout::Summary::of(update_seconds)
+        .context("no updates timed")?
+        .mean;
+
+    let acts = 200;
+    let started = Instant::now();
+    for _ in 0..acts {
+        sac.act(episode.window.as_slice(), 1, true, &mut rng);
+    }
+    let act_seconds = started.elapsed().as_secs_f64() / acts as f64;
+
+    // The loop of `Trainer::run` after pre-training: one update per environment step, the
+    // batch sampling and the buffer's growth included.
+    let steps_per_s = if args.steps == 0 {
+        None
+    } else {
+        let started = Instant::now();
+        for step in 0..args.steps {
+            let action = sac.act(episode.window.as_slice(), 1, true, &mut rng);
+            episode.step(&action, replay)?;
+            let batch = replay.sample(args.batch, &mut rng);
+            sac.update(&batch, step as u64, &mut rng)
+                .context("update")?;
+        }
+        Some(args.steps as f64 / started.elapsed().as_secs_f64())
+    };
+    Ok(Cell {
+        updates_per_s: 1.0 / update,
+        act_us: act_seconds * 1e6,
+        steps_per_s,
+    })
 }
