@@ -28,6 +28,8 @@ jobs:
       CARGO_TERM_COLOR: always
       # The platform's tests make their databases on this server.
       POLAB_TEST_POSTGRES: postgres://postgres:postgres@localhost:5432/postgres
+      # The browser test drives the runner's Chrome (Ubuntu's chromium package is a snap).
+      POLAB_CHROMIUM: /usr/bin/google-chrome
     steps:
       - uses: actions/checkout@v4
       - uses: dtolnay/rust-toolchain@master
@@ -38,7 +40,9 @@ jobs:
       - uses: actions/setup-python@v5
         with:
           python-version: "3.11"
-      - name: Validators of the deployment files
-        run: sudo apt-get update && sudo apt-get install -y docker-compose
+      - name: Validators of the deployment files, TeX Live for the LaTeX tests
+        run: >-
+          sudo apt-get update && sudo apt-get install -y --no-install-recommends docker-compose
+          texlive-latex-base texlive-latex-recommended texlive-latex-extra texlive-pictures
       - name: fmt, clippy, deployment checks and the tests
         run: bash .ci/run
