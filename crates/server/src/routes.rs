@@ -269,8 +269,7 @@ async fn list_executions(
     caller: Caller,
     query: Pairs,
 ) -> Answer<Page<Execution>> {
-    caller.may_read(&state)?;
-    let Query(pairs) = query?;
+    let pairs = read_query(&state, &caller, query)?;
     let filter = ExecutionFilter::from_query(&pairs).map_err(unprocessable)?;
     Ok(Json(state.store.executions(&filter).await?))
 }
@@ -299,13 +298,22 @@ async fn aggregate(
     caller: Caller,
     query: Pairs,
 ) -> Answer<Vec<GroupSeries>> {
-    caller.may_read(&state)?;
-    let Query(pairs) = query?;
+    let pairs = read_query(&state, &caller, query)?;
     let (aggregation, filter) = Aggregation::from_query(&pairs).map_err(unprocessable)?;
     Ok(Json(state.store.aggregate(&filter, &aggregation).await?))
 }
 
 type Pairs = Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>;
+
+/// A read's query pairs, once the caller may read.
+fn read_query(
+    state: &AppState,
+    caller: &Caller,
+    query: Pairs,
+) -> Result<Vec<(String, String)>, ApiError> {
+    caller.may_read(state)?;
+    Ok(query?.0)
+}
 
 fn unprocessable(message: impl Into<String>) -> ApiError {
     ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, message)
@@ -361,8 +369,7 @@ async fn chart(
     caller: Caller,
     query: Pairs,
 ) -> Result<Response, ApiError> {
-    caller.may_read(&state)?;
-    let Query(mut pairs) = query?;
+    let mut pairs = read_query(&state, &caller, query)?;
     let format = take_format(&mut pairs, &[Format::Svg, Format::Tex, Format::Csv])?;
     let (chart, filter) = Chart::from_query(&pairs).map_err(unprocessable)?;
     let groups = state.store.aggregate(&filter, &chart.aggregation).await?;
@@ -417,8 +424,7 @@ async fn summary_table(
     caller: Caller,
     query: Pairs,
 ) -> Result<Response, ApiError> {
-    caller.may_read(&state)?;
-    let Query(mut pairs) = query?;
+    let mut pairs = read_query(&state, &caller, query)?;
     let format = take_format(&mut pairs, &[Format::Json, Format::Tex, Format::Csv])?;
     let (request, filter) = TableRequest::from_query(&pairs).map_err(unprocessable)?;
     let group_by = match &request.group_by {
@@ -449,8 +455,7 @@ async fn metrics(
     caller: Caller,
     query: Pairs,
 ) -> Answer<Vec<String>> {
-    caller.may_read(&state)?;
-    let Query(pairs) = query?;
+    let pairs = read_query(&state, &caller, query)?;
     let filter = ExecutionFilter::from_query(&pairs).map_err(unprocessable)?;
     Ok(Json(state.store.metric_names(&filter).await?))
 }

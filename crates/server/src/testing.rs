@@ -172,6 +172,15 @@ pub async fn server(dialect: Dialect, settings: Settings) -> (TestServer, TestDa
     (serve(&db.url, settings, resolver()).await, db)
 }
 
+/// The next queued job for `worker`, if any.
+pub async fn next_claim(s: &TestServer, worker: &str) -> Option<polab_api::Claim> {
+    s.worker
+        .claim(&claim_request(worker))
+        .await
+        .expect("claim")
+        .claim
+}
+
 /// A claim by `worker` of the tests' version.
 pub fn claim_request(worker: &str) -> ClaimRequest {
     ClaimRequest {

@@ -9,15 +9,16 @@ use polab_api::{
     Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, Finish, Heartbeat, JobState,
     Outcome, Point,
 };
-use polab_server::testing::{DIALECTS, TestServer, claim_request, server, spec, submit};
+use polab_server::testing::{
+    DIALECTS, TestServer, claim_request, next_claim, server, spec, submit,
+};
 use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
 use serde_json::{Value, json};
 
 /// Claims a job that must be there.
 async fn claim_one(s: &TestServer, worker: &str) -> polab_api::Claim {
-    let answer = s.worker.claim(&claim_request(worker)).await.expect("claim");
-    answer.claim.expect("a queued job")
+    next_claim(s, worker).await.expect("a queued job")
 }
 
 fn epoch_points(epochs: std::ops::Range<i64>) -> Vec<Point> {
@@ -480,13 +481,7 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
         )
         .await;
         let mut ran = BTreeMap::new();
-        while let Some(claim) = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-        {
+        while let Some(claim) = next_claim(&s, "a").await {
             // Every third job fails, the rest succeed.
             let outcome = if ran.len() % 3 == 2 {
                 Outcome::Failed
@@ -751,13 +746,7 @@ async fn aggregation_collapses_seeds_and_downsamples_in_the_store() {
         )
         .await;
         // Seed 3's runs are one epoch short; values encode the cost limit, seed and epoch.
-        while let Some(claim) = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-        {
+        while let Some(claim) = next_claim(&s, "a").await {
             let limit = claim.config["agent"]["cost_limit"]
                 .as_f64()
                 .expect("a limit");
@@ -962,13 +951,7 @@ async fn long_series_aggregate_from_blocks_each_point_counted_once() {
         )
         .await;
         let mut runs = Vec::new();
-        while let Some(claim) = s
-            .worker
-            .claim(&claim_request("a"))
-            .await
-            .expect("claim")
-            .claim
-        {
+        while let Some(claim) = next_claim(&s, "a").await {
             let seed = claim.config["seed"].as_f64().expect("a seed");
             let values: Vec<f64> = (0..POINTS)
                 .map(|i| ((i * 7919) % 1000) as f64 * seed)

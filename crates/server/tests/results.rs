@@ -8,7 +8,7 @@ use polab_api::{
     Band, Batch, Chart, ChartStyle, ExecutionFilter, Finish, Format, Outcome, Point, TableRequest,
     XAxis,
 };
-use polab_server::testing::{DIALECTS, TestServer, claim_request, server, submit};
+use polab_server::testing::{DIALECTS, TestServer, next_claim, server, submit};
 use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
 use serde_json::json;
@@ -25,13 +25,7 @@ async fn seed(s: &TestServer) {
     )
     .await;
     submit(s, json!({"name": "sail", "seeds": [1], "config": {"env": "POSail20-v0", "agent": {"cost_limit": 5}}})).await;
-    while let Some(claim) = s
-        .worker
-        .claim(&claim_request("w"))
-        .await
-        .expect("claim")
-        .claim
-    {
+    while let Some(claim) = next_claim(s, "w").await {
         let limit = claim.config["agent"]["cost_limit"]
             .as_f64()
             .expect("a limit");
