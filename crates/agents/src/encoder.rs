@@ -143,7 +143,7 @@ impl Sequence {
                 let (outputs, _) = lstm.forward(window, None);
                 last_step(outputs, batch, len)
             }
-            Self::Gru(gru) => last_step(gru.forward(window, None), batch, len),
+            Self::Gru(gru) => crate::fused::gru_last(gru, window),
             Self::Attention(attention) => attention.forward(window),
         }
     }
@@ -320,7 +320,22 @@ impl Network {
     /// # Shapes
     /// `[batch, L, H]`, `Some([batch, J])` -> `[batch, output]`
     pub fn forward(&self, window: Tensor<3>, joined: Option<Tensor<2>>) -> Tensor<2> {
-        let features = self.sequence.forward(window);
+        self.head(self.features(window), joined)
+    }
+
+    /// The sequence part alone: what [`Network::head`] reads.
+    ///
+    /// # Shapes
+    /// `[batch, L, H] -> [batch, features]`
+    pub fn features(&self, window: Tensor<3>) -> Tensor<2> {
+        self.sequence.forward(window)
+    }
+
+    /// The dense part on features from [`Network::features`], with the joined inputs.
+    ///
+    /// # Shapes
+    /// `[batch, features]`, `Some([batch, J])` -> `[batch, output]`
+    pub fn head(&self, features: Tensor<2>, joined: Option<Tensor<2>>) -> Tensor<2> {
         let features = match joined {
             Some(extra) => Tensor::cat(vec![features, extra], 1),
             None => features,

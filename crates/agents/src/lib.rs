@@ -7,6 +7,7 @@ mod checkpoint;
 pub mod duals;
 pub mod encoder;
 pub mod events;
+pub mod fused;
 pub mod networks;
 pub mod replay;
 pub mod sac;

@@ -114,9 +114,28 @@ impl TwinQ {
     /// # Shapes
     /// `[batch, L, H]`, `[batch, A]` -> (`[batch, 1]`, `[batch, 1]`)
     pub fn forward(&self, window: Tensor<3>, action: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        self.heads(self.features(window), action)
+    }
+
+    /// Each network's sequence features of `window`. Under a frozen copy of the same weights
+    /// they serve [`TwinQ::heads`] again, detached: the actor's loss differentiates the
+    /// critics only with respect to the action, which joins after the sequence layer, so it
+    /// need not run the recurrent or attention layers a second time.
+    ///
+    /// # Shapes
+    /// `[batch, L, H]` -> `[[batch, features]; 2]`
+    pub fn features(&self, window: Tensor<3>) -> [Tensor<2>; 2] {
+        [self.q1.features(window.clone()), self.q2.features(window)]
+    }
+
+    /// Both estimates from [`TwinQ::features`].
+    ///
+    /// # Shapes
+    /// `[[batch, features]; 2]`, `[batch, A]` -> (`[batch, 1]`, `[batch, 1]`)
+    pub fn heads(&self, [f1, f2]: [Tensor<2>; 2], action: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         (
-            self.q1.forward(window.clone(), Some(action.clone())),
-            self.q2.forward(window, Some(action)),
+            self.q1.head(f1, Some(action.clone())),
+            self.q2.head(f2, Some(action)),
         )
     }
 }

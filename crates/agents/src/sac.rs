@@ -442,9 +442,10 @@ impl Sac {
         let y = self.column(&batch.rewards) + not_done.clone() * soft_next * gamma;
 
         // Critic loss: mean squared TD error of both Q networks.
+        let features = self.critic.features(window.clone().autodiff());
         let (q1, q2) = self
             .critic
-            .forward(window.clone().autodiff(), action.clone().autodiff());
+            .heads(features.clone(), action.clone().autodiff());
         let y = y.autodiff();
         let q_loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
         let q_loss_value = check("critic", scalar(&q_loss), self.updates)?;
@@ -456,38 +457,42 @@ impl Sac {
                 let (c1, c2) = safety.target.forward(next_window, next.action);
                 let yc =
                     (self.column(&batch.costs) + not_done * c1.max_pair(c2) * gamma).autodiff();
-                let (qc1, qc2) = safety
-                    .critic
-                    .forward(window.clone().autodiff(), action.autodiff());
+                let features = safety.critic.features(window.clone().autodiff());
+                let (qc1, qc2) = safety.critic.heads(features.clone(), action.autodiff());
                 let loss =
                     (qc1 - yc.clone()).powi_scalar(2).mean() + (qc2 - yc).powi_scalar(2).mean();
                 let value = check("cost critic", scalar(&loss), self.updates)?;
-                Some((loss, value))
+                Some((loss, value, features))
             }
             None => None,
         };
 
         // Actor loss (equation 5.9): alpha log pi - min Q + sigma max Qc, with frozen critics
-        // (their gradients flow to the action, not to their weights).
-        let window = window.autodiff();
+        // (their gradients flow to the action, not to their weights), whose sequence features
+        // of the window are those of the critic losses above, detached.
+        let detached = |features: &[Tensor<2>; 2]| features.clone().map(Tensor::detach);
         let sample = self
             .actor
-            .sample(window.clone(), self.noise(rows, rng).autodiff());
+            .sample(window.autodiff(), self.noise(rows, rng).autodiff());
         let (p1, p2) = self
             .critic
             .clone()
             .no_grad()
-            .forward(window.clone(), sample.action.clone());
+            .heads(detached(&features), sample.action.clone());
         let q_pi = p1.min_pair(p2);
         let mut actor_loss = sample.log_prob.clone() * alpha - q_pi.clone();
-        let cost_pi = self.safety.as_ref().map(|safety| {
-            let (c1, c2) = safety
-                .critic
-                .clone()
-                .no_grad()
-                .forward(window, sample.action.clone());
-            c1.max_pair(c2)
-        });
+        let cost_pi = self
+            .safety
+            .as_ref()
+            .zip(cost_step.as_ref())
+            .map(|(safety, step)| {
+                let (c1, c2) = safety
+                    .critic
+                    .clone()
+                    .no_grad()
+                    .heads(detached(&step.2), sample.action.clone());
+                c1.max_pair(c2)
+            });
         if let (Some(cost_pi), Some(safety)) = (&cost_pi, &self.safety) {
             actor_loss = actor_loss + cost_pi.clone() * safety.sigma.value();
         }
@@ -517,7 +522,7 @@ impl Sac {
             q_mean: scalar(&q_pi.mean()),
             ..UpdateStats::default()
         };
-        if let (Some((loss, value)), Some(cost_pi)) = (cost_step, cost_pi) {
+        if let (Some((loss, value, _)), Some(cost_pi)) = (cost_step, cost_pi) {
             let threshold = self
                 .safety
                 .as_ref()
