@@ -9,7 +9,7 @@
 use burn::module::Param;
 use burn::nn::{Gru, GruConfig, Identity, Initializer, Linear, LinearConfig, Lstm, LstmConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::relu;
 use serde::{Deserialize, Serialize};
 
 /// Which sequence layer reads the window.
@@ -208,8 +208,6 @@ impl WideAttention {
     /// # Shapes
     /// `[batch, L, H] -> [batch, L * H]` (`[batch, 2 L H]` with the residual link)
     pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
-        let [batch, len, dim] = window.dims();
-        let heads = self.heads;
         let mut x = window.clone();
         if let Some(table) = &self.position {
             x = x + table.val().unsqueeze_dim(0);
@@ -217,18 +215,7 @@ impl WideAttention {
         if let Some(table) = &self.fixed_position {
             x = x + table.clone().unsqueeze_dim(0);
         }
-        // [B, L, 3CH] -> [B, 3C, L, H]: one matmul per projection for all heads at once.
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([batch, len, 3 * heads, dim])
-            .swap_dims(1, 2);
-        let q = qkv.clone().narrow(1, 0, heads);
-        let k = qkv.clone().narrow(1, heads, heads);
-        let v = qkv.narrow(1, 2 * heads, heads);
-        let scores = q.matmul(k.swap_dims(2, 3)) / (dim as f64).sqrt();
-        let attended = softmax(scores, 3).matmul(v); // [B, C, L, H]
-        let merged = attended.swap_dims(1, 2).reshape([batch, len, heads * dim]);
+        let merged = crate::fused::wide_attention(self.qkv.forward(x), self.heads);
         let out = self.output.forward(merged).flatten(1, 2);
         if self.residual {
             Tensor::cat(vec![out, window.flatten(1, 2)], 1)

@@ -40,6 +40,14 @@ pub trait FusedOps: Backend {
         w_h: FloatTensor<Self>,
         b_h: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
+
+    /// Scaled dot-product attention of `heads` heads, each `dim` wide, over the window:
+    /// `softmax(q k^T / sqrt(dim)) v` per head, the heads' outputs side by side.
+    ///
+    /// # Shapes
+    /// `qkv` `[B, L, 3 C H]` (the queries of every head, then the keys, then the values) ->
+    /// `[B, L, C H]`
+    fn wide_attention(qkv: FloatTensor<Self>, heads: usize) -> FloatTensor<Self>;
 }
 
 /// The output of `gru` at the last step of `window`: fused on the flex backend, Burn's layer
@@ -78,6 +86,35 @@ pub fn unfused_gru_last(gru: &Gru, window: Tensor<3>) -> Tensor<2> {
     outputs.narrow(1, len - 1, 1).reshape([batch, hidden])
 }
 
+/// [`FusedOps::wide_attention`]: fused on the flex backend, Burn's operations elsewhere.
+///
+/// # Shapes
+/// `[B, L, 3 C H] -> [B, L, C H]`
+pub fn wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    if !runs_fused(&qkv) {
+        return unfused_wide_attention(qkv, heads);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::wide_attention(
+        qkv.into_dispatch(),
+        heads,
+    ))
+}
+
+/// [`FusedOps::wide_attention`] in Burn's operations: the reference for the fused one, and
+/// the path of other backends.
+pub fn unfused_wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [batch, len, width] = qkv.dims();
+    let dim = width / (3 * heads);
+    // [B, L, 3CH] -> [B, 3C, L, H]: one batched matmul per product for all heads at once.
+    let qkv = qkv.reshape([batch, len, 3 * heads, dim]).swap_dims(1, 2);
+    let q = qkv.clone().narrow(1, 0, heads);
+    let k = qkv.clone().narrow(1, heads, heads);
+    let v = qkv.narrow(1, 2 * heads, heads);
+    let scores = q.matmul(k.swap_dims(2, 3)) / (dim as f64).sqrt();
+    let attended = burn::tensor::activation::softmax(scores, 3).matmul(v); // [B, C, L, H]
+    attended.swap_dims(1, 2).reshape([batch, len, heads * dim])
+}
+
 /// Whether `tensor` lives on the flex backend (with or without autodiff).
 fn runs_fused(tensor: &Tensor<3>) -> bool {
     matches!(
@@ -103,6 +140,10 @@ impl FusedOps for Flex {
         b_h: FlexTensor,
     ) -> FlexTensor {
         gru_forward(&x, &w_x, &b_x, &w_h, &b_h, false).0
+    }
+
+    fn wide_attention(qkv: FlexTensor, heads: usize) -> FlexTensor {
+        attention_forward(&qkv, heads, false).0
     }
 }
 
@@ -147,6 +188,41 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
             OpsKind::UnTracked(prep) => {
                 prep.finish(gru_forward(&x, &w_x, &b_x, &w_h, &b_h, false).0)
             }
+        }
+    }
+
+    fn wide_attention(qkv: FloatTensor<Self>, heads: usize) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct AttentionBackward;
+
+        impl Backward<Flex, 1> for AttentionBackward {
+            type State = Vec<AttentionTape>;
+
+            fn backward(
+                self,
+                ops: Ops<Vec<AttentionTape>, 1>,
+                grads: &mut Gradients,
+                _: &mut Checkpointer,
+            ) {
+                let grad = grads.consume::<Flex>(&ops.node);
+                if let [Some(node)] = ops.parents {
+                    grads.register::<Flex>(node.id, attention_backward(&ops.state, &grad));
+                }
+            }
+        }
+
+        let node = qkv.node();
+        let qkv = qkv.into_primitive();
+        match AttentionBackward
+            .prepare::<C>([node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let (out, tapes) = attention_forward(&qkv, heads, true);
+                prep.finish(tapes, out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(attention_forward(&qkv, heads, false).0),
         }
     }
 }
@@ -548,6 +624,207 @@ fn map_lanes<const I: usize, const O: usize>(
     }
 }
 
+/// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
+/// when `keep`.
+fn attention_forward(
+    qkv: &FlexTensor,
+    heads: usize,
+    keep: bool,
+) -> (FlexTensor, Vec<AttentionTape>) {
+    let [batch, len, width] = dims3(qkv);
+    let dim = width / (3 * heads);
+    let pieces = in_pieces(batch, |start, rows| {
+        let qkv = qkv.narrow(0, start, rows);
+        let mut out = vec![0.0; rows * len * heads * dim];
+        let mut probs = vec![0.0; rows * heads * len * len];
+        pulp::Arch::new().dispatch(AttentionRows {
+            qkv: &values(&qkv),
+            len,
+            heads,
+            dim,
+            out: &mut out,
+            probs: &mut probs,
+        });
+        let tape = keep.then(|| AttentionTape {
+            qkv,
+            probs: tensor(probs, [rows * heads * len, len]),
+            heads,
+        });
+        (tensor(out, [rows, len, heads * dim]), tape)
+    });
+    let (outs, tapes): (Vec<_>, Vec<_>) = pieces.into_iter().unzip();
+    (
+        Flex::float_cat(outs, 0),
+        tapes.into_iter().flatten().collect(),
+    )
+}
+
+/// The gradient of `qkv` from the tapes of [`attention_forward`] and that of its output.
+fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> FlexTensor {
+    let batch = grad.layout().shape()[0];
+    let pieces = in_pieces(batch, |start, rows| {
+        let tape = &tapes[start / PIECE_ROWS];
+        let [_, len, width] = dims3(&tape.qkv);
+        let mut dqkv = vec![0.0; rows * len * width];
+        pulp::Arch::new().dispatch(AttentionRowsBackward {
+            qkv: &values(&tape.qkv),
+            probs: &values(&tape.probs),
+            dout: &values(&grad.narrow(0, start, rows)),
+            len,
+            heads: tape.heads,
+            dim: width / (3 * tape.heads),
+            dqkv: &mut dqkv,
+        });
+        tensor(dqkv, [rows, len, width])
+    });
+    Flex::float_cat(pieces, 0)
+}
+
+/// What the backward pass of fused attention needs, for one piece of rows.
+#[derive(Debug, Clone)]
+struct AttentionTape {
+    /// `[rows, L, 3 C H]`.
+    qkv: FlexTensor,
+    /// The attention weights, `[rows C L, L]`.
+    probs: FlexTensor,
+    heads: usize,
+}
+
+/// One head's keys or values, or the gradient of its output, laid out `[H, L]` so that loops
+/// over the window's positions run along contiguous memory.
+#[inline(always)]
+fn gather(qkv: &[f32], width: usize, offset: usize, len: usize, dim: usize, into: &mut [f32]) {
+    for s in 0..len {
+        for i in 0..dim {
+            into[i * len + s] = qkv[s * width + offset + i];
+        }
+    }
+}
+
+/// The forward of [`FusedOps::wide_attention`] for a piece of rows.
+struct AttentionRows<'a> {
+    qkv: &'a [f32],
+    len: usize,
+    heads: usize,
+    dim: usize,
+    out: &'a mut [f32],
+    /// `[rows, C, L, L]`.
+    probs: &'a mut [f32],
+}
+
+impl WithSimd for AttentionRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let (len, heads, dim) = (self.len, self.heads, self.dim);
+        let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
+        let (mut keys, mut vals) = (vec![0.0; dim * len], vec![0.0; dim * len]);
+        for (block, probs) in self.probs.chunks_exact_mut(len * len).enumerate() {
+            let (b, c) = (block / heads, block % heads);
+            let qkv = &self.qkv[b * len * width..][..len * width];
+            gather(qkv, width, (heads + c) * dim, len, dim, &mut keys);
+            gather(qkv, width, (2 * heads + c) * dim, len, dim, &mut vals);
+            for (t, row) in probs.chunks_exact_mut(len).enumerate() {
+                let q = &qkv[t * width + c * dim..][..dim];
+                row.fill(0.0);
+                for (qi, key) in q.iter().zip(keys.chunks_exact(len)) {
+                    for (r, k) in row.iter_mut().zip(key) {
+                        *r += qi * scale * k;
+                    }
+                }
+                softmax(row);
+                let out = &mut self.out[(b * len + t) * heads * dim + c * dim..][..dim];
+                for (o, val) in out.iter_mut().zip(vals.chunks_exact(len)) {
+                    *o = row.iter().zip(val).map(|(p, v)| p * v).sum();
+                }
+            }
+        }
+    }
+}
+
+/// The backward of [`AttentionRows`]: with `P` a row of weights and `dP = dO V^T` its
+/// gradient, the scores' gradient is `P (dP - P . dP)`, and those of q, k and v follow by the
+/// rule of each product.
+struct AttentionRowsBackward<'a> {
+    qkv: &'a [f32],
+    probs: &'a [f32],
+    dout: &'a [f32],
+    len: usize,
+    heads: usize,
+    dim: usize,
+    dqkv: &'a mut [f32],
+}
+
+impl WithSimd for AttentionRowsBackward<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let (len, heads, dim) = (self.len, self.heads, self.dim);
+        let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
+        let mut buffers = vec![0.0; 4 * dim * len];
+        let (mut dp, mut ds) = (vec![0.0; len], vec![0.0; len]);
+        for (block, probs) in self.probs.chunks_exact(len * len).enumerate() {
+            let (b, c) = (block / heads, block % heads);
+            let qkv = &self.qkv[b * len * width..][..len * width];
+            let dout = &self.dout[b * len * heads * dim..][..len * heads * dim];
+            let dqkv = &mut self.dqkv[b * len * width..][..len * width];
+            buffers.fill(0.0);
+            let (keys, rest) = buffers.split_at_mut(dim * len);
+            let (vals, rest) = rest.split_at_mut(dim * len);
+            let (dkeys, dvals) = rest.split_at_mut(dim * len);
+            gather(qkv, width, (heads + c) * dim, len, dim, keys);
+            gather(qkv, width, (2 * heads + c) * dim, len, dim, vals);
+            for (t, row) in probs.chunks_exact(len).enumerate() {
+                let d_out = &dout[t * heads * dim + c * dim..][..dim];
+                let q = &qkv[t * width + c * dim..][..dim];
+                dp.fill(0.0);
+                let per_unit = d_out.iter().zip(vals.chunks_exact(len));
+                for ((g, val), dval) in per_unit.zip(dvals.chunks_exact_mut(len)) {
+                    for ((d, v), (dv, p)) in dp.iter_mut().zip(val).zip(dval.iter_mut().zip(row)) {
+                        *d += g * v;
+                        *dv += g * p;
+                    }
+                }
+                let mean: f32 = row.iter().zip(&dp).map(|(p, d)| p * d).sum();
+                for ((s, p), d) in ds.iter_mut().zip(row).zip(&dp) {
+                    *s = p * (d - mean) * scale;
+                }
+                let dq = &mut dqkv[t * width + c * dim..][..dim];
+                let per_unit = dq.iter_mut().zip(keys.chunks_exact(len));
+                for ((dqi, key), (qi, dkey)) in
+                    per_unit.zip(q.iter().zip(dkeys.chunks_exact_mut(len)))
+                {
+                    *dqi = ds.iter().zip(key).map(|(s, k)| s * k).sum();
+                    for (dk, s) in dkey.iter_mut().zip(&ds) {
+                        *dk += s * qi;
+                    }
+                }
+            }
+            for s in 0..len {
+                for i in 0..dim {
+                    dqkv[s * width + (heads + c) * dim + i] = dkeys[i * len + s];
+                    dqkv[s * width + (2 * heads + c) * dim + i] = dvals[i * len + s];
+                }
+            }
+        }
+    }
+}
+
+/// A softmax in place, through [`exp`].
+#[inline(always)]
+fn softmax(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for x in row.iter_mut() {
+        *x = exp(*x - max);
+    }
+    let total: f32 = row.iter().sum();
+    for x in row.iter_mut() {
+        *x /= total;
+    }
+}
+
 /// Part `k` of a row of gates `n` wide.
 #[inline(always)]
 fn part(row: &[f32], k: usize, n: usize) -> &[f32] {
@@ -690,6 +967,31 @@ mod tests {
                 assert_close(&format!("{case} parameter {i}"), f, p);
             }
             assert_close(&format!("{case} window"), &fused.2, &plain.2);
+        }
+    }
+
+    #[test]
+    fn fused_attention_matches_burns_output_and_gradient() {
+        let device = Device::flex().autodiff();
+        device.seed(13);
+        // The last case splits into two pieces of rows.
+        for (batch, len, heads, dim) in [(3, 1, 1, 3), (5, 7, 2, 3), (2, 16, 4, 5), (70, 4, 3, 2)] {
+            let normal = Distribution::Normal(0.0, 1.5);
+            let qkv =
+                Tensor::<3>::random([batch, len, 3 * heads * dim], normal, &device).require_grad();
+            let readout = Tensor::<3>::random([batch, len, heads * dim], normal, &device);
+            let runs: Vec<_> = [wide_attention, unfused_wide_attention]
+                .into_iter()
+                .map(|attend| {
+                    let out = attend(qkv.clone(), heads);
+                    let grads = (out.clone() * readout.clone()).sum().backward();
+                    let dqkv = qkv.grad(&grads).expect("qkv is tracked");
+                    (values_of(out), values_of(dqkv))
+                })
+                .collect();
+            let case = format!("B={batch} L={len} C={heads} H={dim}");
+            assert_close(&format!("{case} output"), &runs[0].0, &runs[1].0);
+            assert_close(&format!("{case} gradient"), &runs[0].1, &runs[1].1);
         }
     }
 
