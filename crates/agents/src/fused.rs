@@ -736,7 +736,7 @@ impl WithSimd for AttentionRows<'_> {
                 softmax(row);
                 let out = &mut self.out[(b * len + t) * heads * dim + c * dim..][..dim];
                 for (o, val) in out.iter_mut().zip(vals.chunks_exact(len)) {
-                    *o = row.iter().zip(val).map(|(p, v)| p * v).sum();
+                    *o = dot(row, val);
                 }
             }
         }
@@ -787,7 +787,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
                         *dv += g * p;
                     }
                 }
-                let mean: f32 = row.iter().zip(&dp).map(|(p, d)| p * d).sum();
+                let mean = dot(row, &dp);
                 for ((s, p), d) in ds.iter_mut().zip(row).zip(&dp) {
                     *s = p * (d - mean) * scale;
                 }
@@ -796,7 +796,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
                 for ((dqi, key), (qi, dkey)) in
                     per_unit.zip(q.iter().zip(dkeys.chunks_exact_mut(len)))
                 {
-                    *dqi = ds.iter().zip(key).map(|(s, k)| s * k).sum();
+                    *dqi = dot(&ds, key);
                     for (dk, s) in dkey.iter_mut().zip(&ds) {
                         *dk += s * qi;
                     }
@@ -815,14 +815,44 @@ impl WithSimd for AttentionRowsBackward<'_> {
 /// A softmax in place, through [`exp`].
 #[inline(always)]
 fn softmax(row: &mut [f32]) {
-    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let max = fold_lanes(row, row, f32::NEG_INFINITY, |m, x, _| m.max(x), f32::max);
     for x in row.iter_mut() {
         *x = exp(*x - max);
     }
-    let total: f32 = row.iter().sum();
+    let total = fold_lanes(row, row, 0.0, |t, x, _| t + x, |a, b| a + b);
     for x in row.iter_mut() {
         *x /= total;
     }
+}
+
+/// `a . b`, eight partial sums at a time (a float sum in one accumulator cannot vectorise).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    fold_lanes(a, b, 0.0, |acc, x, y| acc + x * y, |a, b| a + b)
+}
+
+/// Folds `step` over pairs of `a` and `b` in eight independent lanes, then the lanes with
+/// `merge`.
+#[inline(always)]
+fn fold_lanes(
+    a: &[f32],
+    b: &[f32],
+    init: f32,
+    step: impl Fn(f32, f32, f32) -> f32,
+    merge: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let mut tail = init;
+    for (x, y) in a8.remainder().iter().zip(b8.remainder()) {
+        tail = step(tail, *x, *y);
+    }
+    let mut lanes = [init; 8];
+    for (x, y) in a8.zip(b8) {
+        for l in 0..8 {
+            lanes[l] = step(lanes[l], x[l], y[l]);
+        }
+    }
+    lanes.into_iter().fold(tail, merge)
 }
 
 /// Part `k` of a row of gates `n` wide.
