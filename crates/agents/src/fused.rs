@@ -233,15 +233,23 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
 /// the number of cores.
 const PIECE_ROWS: usize = 64;
 
-/// `work(start, rows)` for each piece of `batch` rows, in order, spread over the cores.
+/// Threads the fused layers spread their pieces over: `POLAB_THREADS` when set (a worker
+/// running several jobs at once may want 1), else one per core.
+pub fn threads() -> usize {
+    std::env::var("POLAB_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// `work(start, rows)` for each piece of `batch` rows, in order, spread over [`threads`].
 fn in_pieces<T: Send>(batch: usize, work: impl Fn(usize, usize) -> T + Sync) -> Vec<T> {
     let pieces: Vec<(usize, usize)> = (0..batch)
         .step_by(PIECE_ROWS)
         .map(|start| (start, PIECE_ROWS.min(batch - start)))
         .collect();
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(pieces.len());
+    let threads = threads().min(pieces.len());
     if threads <= 1 {
         return pieces
             .iter()

@@ -112,8 +112,13 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
     if !args.json {
         println!(
             "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates and {} loop \
-             steps per cell; one thread",
-            spec.id, args.hidden, args.batch, args.updates, args.steps
+             steps per cell; fused GRU and attention on {} threads, the rest on one",
+            spec.id,
+            args.hidden,
+            args.batch,
+            args.updates,
+            args.steps,
+            polab_agents::fused::threads()
         );
         println!(
             "{:<10} {:>4} {:>13} {:>10} {:>10} {:>12} {:>12}",
