@@ -136,24 +136,13 @@ impl Sequence {
     /// # Shapes
     /// `[batch, L, H] -> [batch, features]`
     pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
-        let [batch, len, _] = window.dims();
         match self {
             Self::Flatten(_) => window.flatten(1, 2),
-            Self::Lstm(lstm) => {
-                let (outputs, _) = lstm.forward(window, None);
-                last_step(outputs, batch, len)
-            }
+            Self::Lstm(lstm) => crate::fused::lstm_last(lstm, window),
             Self::Gru(gru) => crate::fused::gru_last(gru, window),
             Self::Attention(attention) => attention.forward(window),
         }
     }
-}
-
-/// The newest step of a recurrent layer's outputs. `narrow` keeps one slice of the sequence, so
-/// its gradient is a single scatter, not one zero tensor per step.
-fn last_step(outputs: Tensor<3>, batch: usize, len: usize) -> Tensor<2> {
-    let hidden = outputs.dims()[2];
-    outputs.narrow(1, len - 1, 1).reshape([batch, hidden])
 }
 
 /// Multi-head self-attention whose every head is as wide as a frame (thesis 5.1.3, "wide"

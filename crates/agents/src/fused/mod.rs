@@ -1,0 +1,544 @@
+//! Fused layers for the flex CPU backend: the GRU, the LSTM and wide attention.
+//!
+//! Burn's recurrent layers run one gate controller per gate (two matmuls each per step),
+//! compute their transcendentals with scalar libm calls, and write every step into an output
+//! tensor whose gradient is as large as the whole sequence, once per step, so their backward
+//! grows with L^2; its attention is five passes over tracked `[B, C, L, L]` tensors and a
+//! thousand tiny batched matmuls. The encoders need only the last state and one small head
+//! dimension, so here each layer is one operation with its own backward (a Burn backend
+//! extension): see [`recurrent`] and [`attention`]. Every kernel splits the batch into pieces of
+//! rows run on every core, and its elementwise arithmetic vectorises ([`simd`]).
+//!
+//! The layers keep Burn's parameters (and so its initialisation and checkpoints); only the
+//! arithmetic is new. They run on the flex backend, plain or under autodiff; other backends
+//! (wgpu) run Burn's layers, and the tests hold the two to 1e-5, outputs and gradients.
+
+mod attention;
+mod recurrent;
+mod simd;
+
+pub use simd::{exp, sigmoid, tanh};
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, DispatchDevice, Flex, backend_extension};
+use burn::nn::{GateController, Gru, Linear, Lstm};
+use burn::prelude::*;
+
+use attention::{AttentionTape, attention_backward, attention_forward};
+use recurrent::{Cell, GruCell, LstmCell, Tape};
+
+/// Operations the flex backend runs fused; see the module's documentation.
+#[backend_extension(Flex, Autodiff)]
+pub trait FusedOps: Backend {
+    /// The last hidden state of a GRU (reset gate applied after the hidden matmul, as Burn's
+    /// default and cuDNN) over `x` from `h_0 = 0`.
+    ///
+    /// # Shapes
+    /// `x` `[B, L, D]`; `w_x` `[D, 3H]` and `w_h` `[H, 3H]` with the gates in the order reset,
+    /// update, new; `b_x`, `b_h` `[3H]` -> `[B, H]`
+    fn gru_last(
+        x: FloatTensor<Self>,
+        w_x: FloatTensor<Self>,
+        b_x: FloatTensor<Self>,
+        w_h: FloatTensor<Self>,
+        b_h: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+
+    /// The last hidden state of an LSTM over `x` from `h_0 = c_0 = 0`.
+    ///
+    /// # Shapes
+    /// `x` `[B, L, D]`; `w_x` `[D, 4H]` and `w_h` `[H, 4H]` with the gates in the order input,
+    /// forget, output, cell; `b_x`, `b_h` `[4H]` -> `[B, H]`
+    fn lstm_last(
+        x: FloatTensor<Self>,
+        w_x: FloatTensor<Self>,
+        b_x: FloatTensor<Self>,
+        w_h: FloatTensor<Self>,
+        b_h: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+
+    /// Scaled dot-product attention of `heads` heads, each `dim` wide, over the window:
+    /// `softmax(q k^T / sqrt(dim)) v` per head, the heads' outputs side by side.
+    ///
+    /// # Shapes
+    /// `qkv` `[B, L, 3 C H]` (the queries of every head, then the keys, then the values) ->
+    /// `[B, L, C H]`
+    fn wide_attention(qkv: FloatTensor<Self>, heads: usize) -> FloatTensor<Self>;
+}
+
+/// The output of `gru` at the last step of `window`: fused on the flex backend, Burn's layer
+/// elsewhere (and for settings the fused cell does not cover: clipping, reset before the
+/// matmul).
+///
+/// # Shapes
+/// `[B, L, D] -> [B, H]`
+pub fn gru_last(gru: &Gru, window: Tensor<3>) -> Tensor<2> {
+    if !runs_fused(&window) || gru.clip.is_some() || !gru.reset_after {
+        return unfused_gru_last(gru, window);
+    }
+    let (w_x, b_x, w_h, b_h) = stacked(&[&gru.reset_gate, &gru.update_gate, &gru.new_gate]);
+    Tensor::from_dispatch(<Dispatch as FusedOps>::gru_last(
+        window.into_dispatch(),
+        w_x.into_dispatch(),
+        b_x.into_dispatch(),
+        w_h.into_dispatch(),
+        b_h.into_dispatch(),
+    ))
+}
+
+/// Burn's own GRU, its output at the last step: the reference the fused layer is tested
+/// against, and the path of backends without a fused one.
+pub fn unfused_gru_last(gru: &Gru, window: Tensor<3>) -> Tensor<2> {
+    let len = window.dims()[1];
+    last_step(gru.forward(window, None), len)
+}
+
+/// The output of `lstm` at the last step of `window`: fused on the flex backend, Burn's layer
+/// elsewhere (and for settings the fused cell does not cover: coupled input and forget gates,
+/// clipping, reversed or sequence-first input).
+///
+/// # Shapes
+/// `[B, L, D] -> [B, H]`
+pub fn lstm_last(lstm: &Lstm, window: Tensor<3>) -> Tensor<2> {
+    let plain = lstm.clip.is_none() && !lstm.reverse && lstm.batch_first;
+    let Some(forget) = lstm
+        .forget_gate
+        .as_ref()
+        .filter(|_| plain && runs_fused(&window))
+    else {
+        return unfused_lstm_last(lstm, window);
+    };
+    let gates = [&lstm.input_gate, forget, &lstm.output_gate, &lstm.cell_gate];
+    let (w_x, b_x, w_h, b_h) = stacked(&gates);
+    Tensor::from_dispatch(<Dispatch as FusedOps>::lstm_last(
+        window.into_dispatch(),
+        w_x.into_dispatch(),
+        b_x.into_dispatch(),
+        w_h.into_dispatch(),
+        b_h.into_dispatch(),
+    ))
+}
+
+/// Burn's own LSTM, its output at the last step: the reference the fused layer is tested
+/// against, and the path of backends without a fused one.
+pub fn unfused_lstm_last(lstm: &Lstm, window: Tensor<3>) -> Tensor<2> {
+    let len = window.dims()[1];
+    last_step(lstm.forward(window, None).0, len)
+}
+
+/// The newest step of a recurrent layer's outputs. `narrow` keeps one slice of the sequence,
+/// so its gradient is a single scatter, not one zero tensor per step.
+fn last_step(outputs: Tensor<3>, len: usize) -> Tensor<2> {
+    let [batch, _, hidden] = outputs.dims();
+    outputs.narrow(1, len - 1, 1).reshape([batch, hidden])
+}
+
+/// The gates' input and hidden weights and biases side by side, in the order given:
+/// `[D, G H]`, `[G H]`, `[H, G H]`, `[G H]`.
+fn stacked(gates: &[&GateController]) -> (Tensor<2>, Tensor<1>, Tensor<2>, Tensor<1>) {
+    let stack = |linear: fn(&GateController) -> &Linear| {
+        let weights = gates.iter().map(|g| linear(g).weight.val()).collect();
+        let biases = gates.iter().map(|g| bias(linear(g))).collect();
+        (Tensor::cat(weights, 1), Tensor::cat(biases, 0))
+    };
+    let (w_x, b_x) = stack(|g| &g.input_transform);
+    let (w_h, b_h) = stack(|g| &g.hidden_transform);
+    (w_x, b_x, w_h, b_h)
+}
+
+/// [`FusedOps::wide_attention`]: fused on the flex backend, Burn's operations elsewhere.
+///
+/// # Shapes
+/// `[B, L, 3 C H] -> [B, L, C H]`
+pub fn wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    if !runs_fused(&qkv) {
+        return unfused_wide_attention(qkv, heads);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::wide_attention(
+        qkv.into_dispatch(),
+        heads,
+    ))
+}
+
+/// [`FusedOps::wide_attention`] in Burn's operations: the reference for the fused one, and
+/// the path of other backends.
+pub fn unfused_wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [batch, len, width] = qkv.dims();
+    let dim = width / (3 * heads);
+    // [B, L, 3CH] -> [B, 3C, L, H]: one batched matmul per product for all heads at once.
+    let qkv = qkv.reshape([batch, len, 3 * heads, dim]).swap_dims(1, 2);
+    let q = qkv.clone().narrow(1, 0, heads);
+    let k = qkv.clone().narrow(1, heads, heads);
+    let v = qkv.narrow(1, 2 * heads, heads);
+    let scores = q.matmul(k.swap_dims(2, 3)) / (dim as f64).sqrt();
+    let attended = burn::tensor::activation::softmax(scores, 3).matmul(v); // [B, C, L, H]
+    attended.swap_dims(1, 2).reshape([batch, len, heads * dim])
+}
+
+/// Whether `tensor` lives on the flex backend (with or without autodiff).
+fn runs_fused(tensor: &Tensor<3>) -> bool {
+    matches!(
+        tensor.device().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
+}
+
+/// A layer's bias, zeros when it has none.
+fn bias(linear: &Linear) -> Tensor<1> {
+    match &linear.bias {
+        Some(b) => b.val(),
+        None => Tensor::zeros([linear.weight.dims()[1]], &linear.weight.device()),
+    }
+}
+
+impl FusedOps for Flex {
+    fn gru_last(
+        x: FlexTensor,
+        w_x: FlexTensor,
+        b_x: FlexTensor,
+        w_h: FlexTensor,
+        b_h: FlexTensor,
+    ) -> FlexTensor {
+        recurrent::forward::<GruCell>(&x, &w_x, &b_x, &w_h, &b_h, false).0
+    }
+
+    fn lstm_last(
+        x: FlexTensor,
+        w_x: FlexTensor,
+        b_x: FlexTensor,
+        w_h: FlexTensor,
+        b_h: FlexTensor,
+    ) -> FlexTensor {
+        recurrent::forward::<LstmCell>(&x, &w_x, &b_x, &w_h, &b_h, false).0
+    }
+
+    fn wide_attention(qkv: FlexTensor, heads: usize) -> FlexTensor {
+        attention_forward(&qkv, heads, false).0
+    }
+}
+
+impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
+    fn gru_last(
+        x: FloatTensor<Self>,
+        w_x: FloatTensor<Self>,
+        b_x: FloatTensor<Self>,
+        w_h: FloatTensor<Self>,
+        b_h: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        tracked_recurrent::<GruCell, C>([x, w_x, b_x, w_h, b_h])
+    }
+
+    fn lstm_last(
+        x: FloatTensor<Self>,
+        w_x: FloatTensor<Self>,
+        b_x: FloatTensor<Self>,
+        w_h: FloatTensor<Self>,
+        b_h: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        tracked_recurrent::<LstmCell, C>([x, w_x, b_x, w_h, b_h])
+    }
+
+    fn wide_attention(qkv: FloatTensor<Self>, heads: usize) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct AttentionBackward;
+
+        impl Backward<Flex, 1> for AttentionBackward {
+            type State = Vec<AttentionTape>;
+
+            fn backward(
+                self,
+                ops: Ops<Vec<AttentionTape>, 1>,
+                grads: &mut Gradients,
+                _: &mut Checkpointer,
+            ) {
+                let grad = grads.consume::<Flex>(&ops.node);
+                if let [Some(node)] = ops.parents {
+                    grads.register::<Flex>(node.id, attention_backward(&ops.state, &grad));
+                }
+            }
+        }
+
+        let node = qkv.node();
+        let qkv = qkv.into_primitive();
+        match AttentionBackward
+            .prepare::<C>([node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let (out, tapes) = attention_forward(&qkv, heads, true);
+                prep.finish(tapes, out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(attention_forward(&qkv, heads, false).0),
+        }
+    }
+}
+
+/// A fused recurrent layer under autodiff: the tapes of the forward pass when anything is
+/// tracked, and [`recurrent::backward`] as its backward step.
+fn tracked_recurrent<R: Cell, C: CheckpointStrategy>(
+    inputs: [FloatTensor<Autodiff<Flex, C>>; 5],
+) -> FloatTensor<Autodiff<Flex, C>> {
+    #[derive(Debug)]
+    struct RecurrentBackward<R>(std::marker::PhantomData<R>);
+
+    impl<R: Cell> Backward<Flex, 5> for RecurrentBackward<R> {
+        type State = Vec<Tape<R>>;
+
+        fn backward(self, ops: Ops<Vec<Tape<R>>, 5>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let grad = grads.consume::<Flex>(&ops.node);
+            let wants_x = ops.parents[0].is_some();
+            let computed = recurrent::backward(&ops.state, &grad, wants_x);
+            for (parent, grad) in ops.parents.into_iter().zip(computed) {
+                if let (Some(node), Some(grad)) = (parent, grad) {
+                    grads.register::<Flex>(node.id, grad);
+                }
+            }
+        }
+    }
+
+    let nodes = inputs.each_ref().map(|t| t.node());
+    let [x, w_x, b_x, w_h, b_h] = inputs.map(|t| t.into_primitive());
+    let backward = RecurrentBackward::<R>(std::marker::PhantomData);
+    match backward.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let (last, tapes) = recurrent::forward::<R>(&x, &w_x, &b_x, &w_h, &b_h, true);
+            prep.finish(tapes, last)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(recurrent::forward::<R>(&x, &w_x, &b_x, &w_h, &b_h, false).0)
+        }
+    }
+}
+
+/// Rows of the batch per independent piece of a fused layer's work. The rows of a recurrent
+/// layer never meet, so pieces run on as many threads as there are cores; the piece size is
+/// fixed, and pieces' weight gradients are summed in order, so that results do not depend on
+/// the number of cores.
+const PIECE_ROWS: usize = 64;
+
+/// Threads the fused layers spread their pieces over: `POLAB_THREADS` when set (a worker
+/// running several jobs at once may want 1), else one per core.
+pub fn threads() -> usize {
+    std::env::var("POLAB_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// `work(start, rows)` for each piece of `batch` rows, in order, spread over [`threads`].
+fn in_pieces<T: Send>(batch: usize, work: impl Fn(usize, usize) -> T + Sync) -> Vec<T> {
+    let pieces: Vec<(usize, usize)> = (0..batch)
+        .step_by(PIECE_ROWS)
+        .map(|start| (start, PIECE_ROWS.min(batch - start)))
+        .collect();
+    let threads = threads().min(pieces.len());
+    if threads <= 1 {
+        return pieces
+            .iter()
+            .map(|&(start, rows)| work(start, rows))
+            .collect();
+    }
+    let (pieces, work) = (&pieces, &work);
+    let mut done: Vec<(usize, T)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|thread| {
+                scope.spawn(move || {
+                    let mine = pieces.iter().enumerate().skip(thread).step_by(threads);
+                    mine.map(|(i, &(start, rows))| (i, work(start, rows)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    });
+    done.sort_by_key(|(i, _)| *i);
+    done.into_iter().map(|(_, t)| t).collect()
+}
+
+fn dims3(t: &FlexTensor) -> [usize; 3] {
+    let shape = t.layout().shape();
+    [shape[0], shape[1], shape[2]]
+}
+
+/// The values of a flex tensor, laid out row-major.
+fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("f32").to_vec()),
+    }
+}
+
+fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::{ModuleVisitor, Param};
+    use burn::nn::GruConfig;
+    use burn::nn::LstmConfig;
+    use burn::tensor::Distribution;
+
+    fn values_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().expect("f32")
+    }
+
+    fn assert_close(what: &str, fused: &[f32], plain: &[f32]) {
+        assert_eq!(fused.len(), plain.len(), "{what}: lengths");
+        for (i, (f, p)) in fused.iter().zip(plain).enumerate() {
+            assert!(
+                (f - p).abs() <= 1e-5 * p.abs().max(1.0),
+                "{what}[{i}]: fused {f} vs Burn {p}"
+            );
+        }
+    }
+
+    /// Every parameter's gradient, in visiting order.
+    struct Grads<'a>(&'a burn::tensor::Gradients, Vec<Vec<f32>>);
+
+    impl ModuleVisitor for Grads<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let grad = param
+                .val()
+                .grad(self.0)
+                .expect("every parameter has a gradient");
+            self.1.push(values_of(grad));
+        }
+    }
+
+    #[test]
+    fn elementwise_functions_match_the_standard_library() {
+        for i in -3480..=3520 {
+            let x = i as f32 * 0.025; // -87 to 88, the range exp does not saturate in
+            let e = f64::from(x).exp();
+            assert!(
+                (f64::from(exp(x)) - e).abs() <= 3e-7 * e,
+                "exp({x}) = {} vs {e}",
+                exp(x)
+            );
+            assert!(
+                (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs() < 2e-7,
+                "sigmoid({x})"
+            );
+            assert!((tanh(x) - x.tanh()).abs() < 2e-7, "tanh({x})");
+        }
+        assert_eq!(exp(-1000.0), exp(-87.0), "saturates below");
+        assert!(
+            exp(-1000.0) > 0.0 && exp(1000.0).is_finite(),
+            "saturates above"
+        );
+        assert!(sigmoid(-200.0) < 1e-37 && sigmoid(200.0) == 1.0);
+        assert_eq!((tanh(-50.0), tanh(50.0)), (-1.0, 1.0));
+    }
+
+    /// The fused layer against Burn's on random windows of each size: output, every
+    /// parameter's gradient and the window's gradient, within 1e-5.
+    fn assert_matches_burn<M: Module>(
+        layer: &M,
+        fused: fn(&M, Tensor<3>) -> Tensor<2>,
+        plain: fn(&M, Tensor<3>) -> Tensor<2>,
+        [batch, len, dim, hidden]: [usize; 4],
+        parameters: usize,
+    ) {
+        let device = layer.devices()[0].clone();
+        let normal = Distribution::Normal(0.0, 1.0);
+        let window = Tensor::<3>::random([batch, len, dim], normal, &device).require_grad();
+        // A random linear read-out, so every output carries its own gradient, averaged over
+        // the batch as the losses are (a sum's gradients would carry the batch's rounding).
+        let readout = Tensor::<2>::random([batch, hidden], normal, &device) / batch as f64;
+        let runs: Vec<_> = [fused, plain]
+            .into_iter()
+            .map(|last| {
+                let out = last(layer, window.clone());
+                let grads = (out.clone() * readout.clone()).sum().backward();
+                let mut params = Grads(&grads, Vec::new());
+                layer.visit(&mut params);
+                let dx = window.grad(&grads).expect("the window is tracked");
+                (values_of(out), params.1, values_of(dx))
+            })
+            .collect();
+        let (fused, plain) = (&runs[0], &runs[1]);
+        let case = format!("B={batch} L={len} D={dim} H={hidden}");
+        assert_close(&format!("{case} output"), &fused.0, &plain.0);
+        assert_eq!(fused.1.len(), parameters, "{case}: parameters");
+        for (i, (f, p)) in fused.1.iter().zip(&plain.1).enumerate() {
+            assert_close(&format!("{case} parameter {i}"), f, p);
+        }
+        assert_close(&format!("{case} window"), &fused.2, &plain.2);
+    }
+
+    /// Sizes to test; the last splits into three pieces of rows, the last one short.
+    const SIZES: [[usize; 4]; 4] = [[4, 1, 3, 5], [6, 7, 3, 8], [3, 16, 5, 16], [150, 4, 3, 9]];
+
+    #[test]
+    fn the_fused_gru_matches_burns_output_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(11);
+        for [batch, len, dim, hidden] in SIZES {
+            let gru = GruConfig::new(dim, hidden, true).init(&device);
+            let size = [batch, len, dim, hidden];
+            assert_matches_burn(&gru, gru_last, unfused_gru_last, size, 12);
+        }
+    }
+
+    #[test]
+    fn the_fused_lstm_matches_burns_output_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(17);
+        for [batch, len, dim, hidden] in SIZES {
+            let lstm = LstmConfig::new(dim, hidden, true).init(&device);
+            let size = [batch, len, dim, hidden];
+            assert_matches_burn(&lstm, lstm_last, unfused_lstm_last, size, 16);
+        }
+    }
+
+    #[test]
+    fn fused_attention_matches_burns_output_and_gradient() {
+        let device = Device::flex().autodiff();
+        device.seed(13);
+        // The last case splits into two pieces of rows.
+        for (batch, len, heads, dim) in [(3, 1, 1, 3), (5, 7, 2, 3), (2, 16, 4, 5), (70, 4, 3, 2)] {
+            let normal = Distribution::Normal(0.0, 1.5);
+            let qkv =
+                Tensor::<3>::random([batch, len, 3 * heads * dim], normal, &device).require_grad();
+            let readout =
+                Tensor::<3>::random([batch, len, heads * dim], normal, &device) / batch as f64;
+            let runs: Vec<_> = [wide_attention, unfused_wide_attention]
+                .into_iter()
+                .map(|attend| {
+                    let out = attend(qkv.clone(), heads);
+                    let grads = (out.clone() * readout.clone()).sum().backward();
+                    let dqkv = qkv.grad(&grads).expect("qkv is tracked");
+                    (values_of(out), values_of(dqkv))
+                })
+                .collect();
+            let case = format!("B={batch} L={len} C={heads} H={dim}");
+            assert_close(&format!("{case} output"), &runs[0].0, &runs[1].0);
+            assert_close(&format!("{case} gradient"), &runs[0].1, &runs[1].1);
+        }
+    }
+
+    #[test]
+    fn the_fused_gru_runs_without_autodiff_too() {
+        let device = Device::flex();
+        device.seed(5);
+        let gru = GruConfig::new(3, 6, true).init(&device);
+        let window = Tensor::<3>::random([2, 9, 3], Distribution::Normal(0.0, 1.0), &device);
+        assert_close(
+            "untracked output",
+            &values_of(gru_last(&gru, window.clone())),
+            &values_of(unfused_gru_last(&gru, window)),
+        );
+    }
+}

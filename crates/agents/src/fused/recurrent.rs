@@ -1,0 +1,541 @@
+//! Recurrent layers fused: the whole sequence as one operation with backpropagation through
+//! time written out. One driver runs either cell ([`GruCell`], [`LstmCell`]): the input
+//! projection of every step in one matmul, one `h W_h` matmul per step, the cell's arithmetic in
+//! one SIMD pass per step, and the weight gradients of all steps in one matmul each.
+
+use std::fmt::Debug;
+use std::marker::PhantomData;
+
+use pulp::{Simd, WithSimd};
+
+use burn::backend::Flex;
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::FloatTensorOps;
+use burn::prelude::Shape;
+
+use super::simd::{map_lanes, part, sigmoid, tanh};
+use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
+
+/// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
+/// `gx = x W_x` and `gh = h W_h` come without their biases, `GATES` blocks of `H` each.
+pub(super) trait Cell: Copy + Default + Debug + Send + Sync + 'static {
+    /// Blocks of the projections.
+    const GATES: usize;
+    /// Values per unit the backward pass needs from a step.
+    const SAVED: usize;
+    /// Whether the cell carries a state besides `h` (the LSTM's `c`); without one, `c` and
+    /// `next_c` are empty.
+    const CELL_STATE: bool;
+
+    /// `next_h` (and `next_c`) from the projections and the state; with `KEEP`, what the
+    /// backward pass needs into `saved`.
+    fn forward<const KEEP: bool>(
+        rows: Projections<'_>,
+        h: &[f32],
+        c: &[f32],
+        next_h: &mut [f32],
+        next_c: &mut [f32],
+        saved: &mut [f32],
+    );
+
+    /// From the gradients `dh` and `dc` of the step's outputs: the gradients of the
+    /// projections' pre-activations (`dgx`, `dgh`) and the parts of the previous state's
+    /// gradients that do not pass through `W_h` (`carried_h`, `carried_c`).
+    #[allow(clippy::too_many_arguments)]
+    fn backward(
+        saved: &[f32],
+        h: &[f32],
+        dh: &[f32],
+        dc: &[f32],
+        dgx: &mut [f32],
+        dgh: &mut [f32],
+        carried_h: &mut [f32],
+        carried_c: &mut [f32],
+    );
+}
+
+/// One row's projections and the biases.
+#[derive(Clone, Copy)]
+pub(super) struct Projections<'a> {
+    gx: &'a [f32],
+    b_x: &'a [f32],
+    gh: &'a [f32],
+    b_h: &'a [f32],
+}
+
+/// The GRU of Burn's default (and cuDNN's): reset gate after the hidden matmul, gates in the
+/// order reset, update, new. `h' = (1 - z) n + z h`, `r, z = sigmoid(x + h parts)`,
+/// `n = tanh(x_n + r (W_hn h + b_hn))`.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct GruCell;
+
+impl Cell for GruCell {
+    const GATES: usize = 3;
+    const SAVED: usize = 4;
+    const CELL_STATE: bool = false;
+
+    #[inline(always)]
+    fn forward<const KEEP: bool>(
+        p: Projections<'_>,
+        h: &[f32],
+        _: &[f32],
+        next_h: &mut [f32],
+        _: &mut [f32],
+        saved: &mut [f32],
+    ) {
+        let n = h.len();
+        let blocks = |k| {
+            [
+                part(p.gx, k, n),
+                part(p.b_x, k, n),
+                part(p.gh, k, n),
+                part(p.b_h, k, n),
+            ]
+        };
+        let [[xr, bxr, hr, bhr], [xz, bxz, hz, bhz], [xn, bxn, hn, bhn]] = [0, 1, 2].map(blocks);
+        let inputs = [xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h];
+        let step = |[xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h]: [f32; 13]| {
+            let r = sigmoid(xr + bxr + hr + bhr);
+            let z = sigmoid(xz + bxz + hz + bhz);
+            let hidden_n = hn + bhn;
+            let c = tanh(xn + bxn + r * hidden_n);
+            [(1.0 - z) * c + z * h, r, z, c, hidden_n]
+        };
+        if KEEP {
+            let [sr, sz, sc, shn] = split4(saved, n);
+            map_lanes(inputs, [next_h, sr, sz, sc, shn], step);
+        } else {
+            map_lanes(inputs, [next_h], |x| [step(x)[0]]);
+        }
+    }
+
+    #[inline(always)]
+    fn backward(
+        saved: &[f32],
+        h: &[f32],
+        dh: &[f32],
+        _: &[f32],
+        dgx: &mut [f32],
+        dgh: &mut [f32],
+        carried_h: &mut [f32],
+        _: &mut [f32],
+    ) {
+        let n = h.len();
+        let saved = [0, 1, 2, 3].map(|k| part(saved, k, n));
+        let [sr, sz, sc, shn] = saved;
+        let [dxr, dxz, dxn] = split3(dgx, n);
+        let [dhr, dhz, dhn] = split3(dgh, n);
+        let outputs = [dxr, dxz, dxn, dhr, dhz, dhn, carried_h];
+        map_lanes(
+            [sr, sz, sc, shn, h, dh],
+            outputs,
+            |[r, z, c, hidden_n, h, g]| {
+                let dc = g * (1.0 - z) * (1.0 - c * c);
+                let dr = dc * hidden_n * r * (1.0 - r);
+                let dz = g * (h - c) * z * (1.0 - z);
+                [dr, dz, dc, dr, dz, dc * r, g * z]
+            },
+        );
+    }
+}
+
+/// Burn's LSTM (no peepholes, separate forget gate, no clipping), gates in the order input,
+/// forget, output, cell: `c' = f c + i g`, `h' = o tanh(c')`.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct LstmCell;
+
+impl Cell for LstmCell {
+    const GATES: usize = 4;
+    const SAVED: usize = 6;
+    const CELL_STATE: bool = true;
+
+    #[inline(always)]
+    fn forward<const KEEP: bool>(
+        p: Projections<'_>,
+        h: &[f32],
+        c: &[f32],
+        next_h: &mut [f32],
+        next_c: &mut [f32],
+        saved: &mut [f32],
+    ) {
+        let n = h.len();
+        let blocks = |k| {
+            [
+                part(p.gx, k, n),
+                part(p.b_x, k, n),
+                part(p.gh, k, n),
+                part(p.b_h, k, n),
+            ]
+        };
+        let [
+            [xi, bxi, hi, bhi],
+            [xf, bxf, hf, bhf],
+            [xo, bxo, ho, bho],
+            [xg, bxg, hg, bhg],
+        ] = [0, 1, 2, 3].map(blocks);
+        let inputs = [
+            xi, bxi, hi, bhi, xf, bxf, hf, bhf, xo, bxo, ho, bho, xg, bxg, hg, bhg, c,
+        ];
+        let step = |[
+            xi,
+            bxi,
+            hi,
+            bhi,
+            xf,
+            bxf,
+            hf,
+            bhf,
+            xo,
+            bxo,
+            ho,
+            bho,
+            xg,
+            bxg,
+            hg,
+            bhg,
+            c,
+        ]: [f32; 17]| {
+            let i = sigmoid(xi + bxi + hi + bhi);
+            let f = sigmoid(xf + bxf + hf + bhf);
+            let o = sigmoid(xo + bxo + ho + bho);
+            let g = tanh(xg + bxg + hg + bhg);
+            let next_c = f * c + i * g;
+            let tc = tanh(next_c);
+            [o * tc, next_c, i, f, o, g, c, tc]
+        };
+        if KEEP {
+            let (first, rest) = saved[..6 * n].split_at_mut(4 * n);
+            let [si, sf, so, sg] = split4(first, n);
+            let (sc, stc) = rest.split_at_mut(n);
+            map_lanes(inputs, [next_h, next_c, si, sf, so, sg, sc, stc], step);
+        } else {
+            map_lanes(inputs, [next_h, next_c], |x| {
+                let out = step(x);
+                [out[0], out[1]]
+            });
+        }
+    }
+
+    #[inline(always)]
+    fn backward(
+        saved: &[f32],
+        _: &[f32],
+        dh: &[f32],
+        dc: &[f32],
+        dgx: &mut [f32],
+        dgh: &mut [f32],
+        carried_h: &mut [f32],
+        carried_c: &mut [f32],
+    ) {
+        let n = dh.len();
+        let [si, sf, so, sg, sc, stc] = [0, 1, 2, 3, 4, 5].map(|k| part(saved, k, n));
+        let [dxi, dxf, dxo, dxg] = split4(dgx, n);
+        let [dhi, dhf, dho, dhg] = split4(dgh, n);
+        let outputs = [dxi, dxf, dxo, dxg, dhi, dhf, dho, dhg, carried_c];
+        let inputs = [si, sf, so, sg, sc, stc, dh, dc];
+        map_lanes(inputs, outputs, |[i, f, o, g, c, tc, dh, dc]| {
+            let dct = dc + dh * o * (1.0 - tc * tc);
+            let da_i = dct * g * i * (1.0 - i);
+            let da_f = dct * c * f * (1.0 - f);
+            let da_o = dh * tc * o * (1.0 - o);
+            let da_g = dct * i * (1.0 - g * g);
+            [da_i, da_f, da_o, da_g, da_i, da_f, da_o, da_g, dct * f]
+        });
+        // `h` reaches the next step only through `W_h`.
+        carried_h[..n].fill(0.0);
+    }
+}
+
+fn split3(v: &mut [f32], n: usize) -> [&mut [f32]; 3] {
+    let (a, rest) = v[..3 * n].split_at_mut(n);
+    let (b, c) = rest.split_at_mut(n);
+    [a, b, c]
+}
+
+fn split4(v: &mut [f32], n: usize) -> [&mut [f32]; 4] {
+    let (a, rest) = v[..4 * n].split_at_mut(n);
+    let [b, c, d] = split3(rest, n);
+    [a, b, c, d]
+}
+
+/// The last `h` of a `C` layer over every row of `x`, and the tapes of its pieces when `keep`.
+pub(super) fn forward<C: Cell>(
+    x: &FlexTensor,
+    w_x: &FlexTensor,
+    b_x: &FlexTensor,
+    w_h: &FlexTensor,
+    b_h: &FlexTensor,
+    keep: bool,
+) -> (FlexTensor, Vec<Tape<C>>) {
+    let batch = dims3(x)[0];
+    let pieces = in_pieces(batch, |start, rows| {
+        let x = x.narrow(0, start, rows);
+        Tape::<C>::run(x, w_x.clone(), b_x, w_h.clone(), b_h, keep)
+    });
+    let (lasts, tapes): (Vec<_>, Vec<_>) = pieces.into_iter().unzip();
+    (
+        Flex::float_cat(lasts, 0),
+        tapes.into_iter().flatten().collect(),
+    )
+}
+
+/// The gradients of x, W_x, b_x, W_h and b_h from the tapes of [`forward`] and the gradient of
+/// its output (x's only when `wants_x`). The pieces' weight gradients are summed in order.
+pub(super) fn backward<C: Cell>(
+    tapes: &[Tape<C>],
+    grad: &FlexTensor,
+    wants_x: bool,
+) -> [Option<FlexTensor>; 5] {
+    let batch = grad.layout().shape()[0];
+    let pieces = in_pieces(batch, |start, rows| {
+        tapes[start / PIECE_ROWS].backward(grad.narrow(0, start, rows), wants_x)
+    });
+    let mut pieces = pieces.into_iter();
+    let mut total = pieces.next().expect("a batch has rows");
+    let mut dx = vec![total[0].take()];
+    for piece in pieces {
+        let [piece_dx, rest @ ..] = piece;
+        dx.push(piece_dx);
+        for (sum, part) in total[1..].iter_mut().zip(rest) {
+            *sum = sum.take().zip(part).map(|(a, b)| Flex::float_add(a, b));
+        }
+    }
+    total[0] = dx
+        .into_iter()
+        .collect::<Option<Vec<_>>>()
+        .map(|dx| Flex::float_cat(dx, 0));
+    total
+}
+
+/// What the backward pass of a fused recurrent layer needs from its forward pass, for one
+/// piece of rows.
+#[derive(Debug, Clone)]
+pub(super) struct Tape<C> {
+    /// `[B L, D]`, rows in (batch, step) order.
+    x: FlexTensor,
+    w_x: FlexTensor,
+    w_h: FlexTensor,
+    batch: usize,
+    len: usize,
+    hidden: usize,
+    /// The `h` entering each step, `[L B, H]` (`h_0 = 0` first).
+    states: FlexTensor,
+    /// Per step and row, what [`Cell::forward`] saved, `[L B, SAVED H]`.
+    saved: FlexTensor,
+    cell: PhantomData<C>,
+}
+
+impl<C: Cell> Tape<C> {
+    /// The last `h`, and the tape when `keep`.
+    fn run(
+        x: FlexTensor,
+        w_x: FlexTensor,
+        b_x: &FlexTensor,
+        w_h: FlexTensor,
+        b_h: &FlexTensor,
+        keep: bool,
+    ) -> (FlexTensor, Option<Self>) {
+        let [batch, len, dim] = dims3(&x);
+        let hidden = w_h.layout().shape()[0];
+        let (rows, width) = (batch * hidden, C::GATES * hidden);
+        let cells = if C::CELL_STATE { rows } else { 0 };
+        let x = Flex::float_reshape(x, Shape::new([batch * len, dim]));
+        let gx = Flex::float_matmul(x.clone(), w_x.clone());
+        let (gx, b_x, b_h) = (values(&gx), values(b_x), values(b_h));
+        let mut states = Vec::with_capacity(if keep { len * rows } else { 0 });
+        let mut saved = vec![0.0; if keep { len * rows * C::SAVED } else { 0 }];
+        let mut h = tensor(vec![0.0; rows], [batch, hidden]);
+        let mut c = vec![0.0; cells];
+        let arch = pulp::Arch::new();
+        for t in 0..len {
+            let gh = Flex::float_matmul(h.clone(), w_h.clone());
+            let (gh, h_now) = (values(&gh), values(&h));
+            if keep {
+                states.extend_from_slice(&h_now);
+            }
+            let (mut next_h, mut next_c) = (vec![0.0; rows], vec![0.0; cells]);
+            let step_saved = rows * C::SAVED;
+            arch.dispatch(ForwardStep::<C> {
+                hidden,
+                len,
+                t,
+                gx: &gx,
+                b_x: &b_x,
+                gh: &gh[..batch * width],
+                b_h: &b_h,
+                h: &h_now,
+                c: &c,
+                next_h: &mut next_h,
+                next_c: &mut next_c,
+                saved: keep.then(|| &mut saved[t * step_saved..][..step_saved]),
+                cell: PhantomData,
+            });
+            h = tensor(next_h, [batch, hidden]);
+            c = next_c;
+        }
+        let tape = keep.then(|| Self {
+            x,
+            w_x,
+            w_h,
+            batch,
+            len,
+            hidden,
+            states: tensor(states, [len * batch, hidden]),
+            saved: tensor(saved, [len * batch, C::SAVED * hidden]),
+            cell: PhantomData,
+        });
+        (h, tape)
+    }
+
+    /// The gradients of x, W_x, b_x, W_h and b_h given that of the last `h`.
+    fn backward(&self, grad: FlexTensor, wants_x: bool) -> [Option<FlexTensor>; 5] {
+        let (batch, len, hidden) = (self.batch, self.len, self.hidden);
+        let (rows, width) = (batch * hidden, C::GATES * hidden);
+        let cells = if C::CELL_STATE { rows } else { 0 };
+        let w_h_t = Flex::float_transpose(self.w_h.clone());
+        // Pre-activation gradients: x side in (batch, step) row order like x, hidden side in
+        // (step, batch) order like the states.
+        let mut dgx = vec![0.0; batch * len * width];
+        let mut dgh = vec![0.0; len * batch * width];
+        let (mut dh, mut dc) = (values(&grad).to_vec(), vec![0.0; cells]);
+        let (states, saved) = (values(&self.states), values(&self.saved));
+        let arch = pulp::Arch::new();
+        for t in (0..len).rev() {
+            let (mut carried_h, mut carried_c) = (vec![0.0; rows], vec![0.0; cells]);
+            let step_saved = rows * C::SAVED;
+            let step_dgh = &mut dgh[t * batch * width..][..batch * width];
+            arch.dispatch(BackwardStep::<C> {
+                hidden,
+                len,
+                t,
+                saved: &saved[t * step_saved..][..step_saved],
+                h: &states[t * rows..][..rows],
+                dh: &dh,
+                dc: &dc,
+                dgx: &mut dgx,
+                dgh: step_dgh,
+                carried_h: &mut carried_h,
+                carried_c: &mut carried_c,
+                cell: PhantomData,
+            });
+            if t > 0 {
+                let step = tensor(step_dgh.to_vec(), [batch, width]);
+                let through = Flex::float_matmul(step, w_h_t.clone());
+                for (c, g) in carried_h.iter_mut().zip(values(&through).iter()) {
+                    *c += g;
+                }
+            }
+            (dh, dc) = (carried_h, carried_c);
+        }
+        let dgx = tensor(dgx, [batch * len, width]);
+        let dgh = tensor(dgh, [len * batch, width]);
+        let column_sums = |t: &FlexTensor| {
+            Flex::float_reshape(Flex::float_sum_dim(t.clone(), 0), Shape::new([width]))
+        };
+        let dx = wants_x.then(|| {
+            let dim = self.w_x.layout().shape()[0];
+            let dx = Flex::float_matmul(dgx.clone(), Flex::float_transpose(self.w_x.clone()));
+            Flex::float_reshape(dx, Shape::new([batch, len, dim]))
+        });
+        let dw_x = Flex::float_matmul(Flex::float_transpose(self.x.clone()), dgx.clone());
+        let dw_h = Flex::float_matmul(Flex::float_transpose(self.states.clone()), dgh.clone());
+        [
+            dx,
+            Some(dw_x),
+            Some(column_sums(&dgx)),
+            Some(dw_h),
+            Some(column_sums(&dgh)),
+        ]
+    }
+}
+
+/// The cell arithmetic of forward step `t` over every row, in the widest SIMD the CPU has
+/// (the cell is inlined into `with_simd`, which pulp compiles per instruction set).
+struct ForwardStep<'a, C> {
+    hidden: usize,
+    len: usize,
+    t: usize,
+    /// Every step's input projection, `[B L, GATES H]`.
+    gx: &'a [f32],
+    b_x: &'a [f32],
+    /// This step's hidden projection, `[B, GATES H]`.
+    gh: &'a [f32],
+    b_h: &'a [f32],
+    h: &'a [f32],
+    c: &'a [f32],
+    next_h: &'a mut [f32],
+    next_c: &'a mut [f32],
+    /// This step's part of the tape, `[B, SAVED H]`, when one is kept.
+    saved: Option<&'a mut [f32]>,
+    cell: PhantomData<C>,
+}
+
+impl<C: Cell> WithSimd for ForwardStep<'_, C> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(mut self, _: S) {
+        let n = self.hidden;
+        let (width, cw) = (C::GATES * n, if C::CELL_STATE { n } else { 0 });
+        for b in 0..self.h.len() / n {
+            let rows = Projections {
+                gx: &self.gx[(b * self.len + self.t) * width..][..width],
+                b_x: self.b_x,
+                gh: &self.gh[b * width..][..width],
+                b_h: self.b_h,
+            };
+            let h = &self.h[b * n..][..n];
+            let c = &self.c[b * cw..][..cw];
+            let next_h = &mut self.next_h[b * n..][..n];
+            let next_c = &mut self.next_c[b * cw..][..cw];
+            match &mut self.saved {
+                Some(saved) => {
+                    let saved = &mut saved[b * C::SAVED * n..][..C::SAVED * n];
+                    C::forward::<true>(rows, h, c, next_h, next_c, saved);
+                }
+                None => C::forward::<false>(rows, h, c, next_h, next_c, &mut []),
+            }
+        }
+    }
+}
+
+/// The backward of [`ForwardStep`] over every row.
+struct BackwardStep<'a, C> {
+    hidden: usize,
+    len: usize,
+    t: usize,
+    /// This step's tape, `[B, SAVED H]`.
+    saved: &'a [f32],
+    h: &'a [f32],
+    dh: &'a [f32],
+    dc: &'a [f32],
+    /// Every step's x-side gradient, `[B L, GATES H]`.
+    dgx: &'a mut [f32],
+    /// This step's hidden-side gradient, `[B, GATES H]`.
+    dgh: &'a mut [f32],
+    carried_h: &'a mut [f32],
+    carried_c: &'a mut [f32],
+    cell: PhantomData<C>,
+}
+
+impl<C: Cell> WithSimd for BackwardStep<'_, C> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let n = self.hidden;
+        let (width, cw) = (C::GATES * n, if C::CELL_STATE { n } else { 0 });
+        for b in 0..self.h.len() / n {
+            C::backward(
+                &self.saved[b * C::SAVED * n..][..C::SAVED * n],
+                &self.h[b * n..][..n],
+                &self.dh[b * n..][..n],
+                &self.dc[b * cw..][..cw],
+                &mut self.dgx[(b * self.len + self.t) * width..][..width],
+                &mut self.dgh[b * width..][..width],
+                &mut self.carried_h[b * n..][..n],
+                &mut self.carried_c[b * cw..][..cw],
+            );
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! Elementwise arithmetic that vectorises: an `exp` without libm calls, and loops shaped so
+//! that the compiler keeps lanes in vector registers. Callers run these inside a
+//! [`pulp::WithSimd`] kernel, which pulp compiles for the widest instruction set the CPU has.
+
+/// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
+/// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`);
+/// within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - k * LN2_HI - k * LN2_LO;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let er = p * r * r + r + 1.0;
+    er * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// The logistic function through [`exp`].
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// `tanh` through [`exp`]: `1 - 2 / (e^2x + 1)`, exact to ~1e-7 absolute.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+}
+
+/// `outputs[o][j] = f(inputs[..][j])[o]` for every `j`, eight lanes at a time through local
+/// arrays: the compiler can then keep each lane in a vector register, which it will not do
+/// across a dozen slices it cannot prove apart.
+#[inline(always)]
+pub(super) fn map_lanes<const I: usize, const O: usize>(
+    inputs: [&[f32]; I],
+    mut outputs: [&mut [f32]; O],
+    f: impl Fn([f32; I]) -> [f32; O],
+) {
+    const W: usize = 8;
+    let n = outputs[0].len();
+    let mut j = 0;
+    while j + W <= n {
+        let lanes: [&[f32; W]; I] = inputs.map(|s| s[j..j + W].try_into().expect("W wide"));
+        let mut out = [[0.0f32; W]; O];
+        for l in 0..W {
+            let v = f(lanes.map(|s| s[l]));
+            for o in 0..O {
+                out[o][l] = v[o];
+            }
+        }
+        for (dst, src) in outputs.iter_mut().zip(&out) {
+            dst[j..j + W].copy_from_slice(src);
+        }
+        j += W;
+    }
+    for j in j..n {
+        let v = f(inputs.map(|s| s[j]));
+        for (dst, v) in outputs.iter_mut().zip(v) {
+            dst[j] = v;
+        }
+    }
+}
+
+/// `a . b`, eight partial sums at a time (a float sum in one accumulator cannot vectorise).
+#[inline(always)]
+pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    fold_lanes(a, b, 0.0, |acc, x, y| acc + x * y, |a, b| a + b)
+}
+
+/// Folds `step` over pairs of `a` and `b` in eight independent lanes, then the lanes with
+/// `merge`.
+#[inline(always)]
+pub(super) fn fold_lanes(
+    a: &[f32],
+    b: &[f32],
+    init: f32,
+    step: impl Fn(f32, f32, f32) -> f32,
+    merge: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
+    let mut tail = init;
+    for (x, y) in a8.remainder().iter().zip(b8.remainder()) {
+        tail = step(tail, *x, *y);
+    }
+    let mut lanes = [init; 8];
+    for (x, y) in a8.zip(b8) {
+        for l in 0..8 {
+            lanes[l] = step(lanes[l], x[l], y[l]);
+        }
+    }
+    lanes.into_iter().fold(tail, merge)
+}
+
+/// Part `k` of a row of gates `n` wide.
+#[inline(always)]
+pub(super) fn part(row: &[f32], k: usize, n: usize) -> &[f32] {
+    &row[k * n..][..n]
+}
