@@ -19,7 +19,7 @@ pub(super) fn attention_forward(
 ) -> (FlexTensor, Vec<AttentionTape>) {
     let [batch, len, width] = dims3(qkv);
     let dim = width / (3 * heads);
-    let pieces = in_pieces(batch, |start, rows| {
+    let pieces = in_pieces(batch, batch * heads * len * len * dim, |start, rows| {
         let qkv = qkv.narrow(0, start, rows);
         let mut out = vec![0.0; rows * len * heads * dim];
         let mut probs = vec![0.0; rows * heads * len * len];
@@ -47,8 +47,8 @@ pub(super) fn attention_forward(
 
 /// The gradient of `qkv` from the tapes of [`attention_forward`] and that of its output.
 pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> FlexTensor {
-    let batch = grad.layout().shape()[0];
-    let pieces = in_pieces(batch, |start, rows| {
+    let [batch, len, width] = dims3(grad);
+    let pieces = in_pieces(batch, batch * len * len * width, |start, rows| {
         let tape = &tapes[start / PIECE_ROWS];
         let [_, len, width] = dims3(&tape.qkv);
         let mut dqkv = vec![0.0; rows * len * width];

@@ -332,34 +332,45 @@ pub fn threads() -> usize {
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
-/// `work(start, rows)` for each piece of `batch` rows, in order, spread over [`threads`].
-fn in_pieces<T: Send>(batch: usize, work: impl Fn(usize, usize) -> T + Sync) -> Vec<T> {
+/// Work (in multiply-adds, roughly) below which a fused operation stays on the calling
+/// thread: starting a thread costs tens of microseconds, as much as a small layer's step.
+const PARALLEL_WORK: usize = 1 << 21;
+
+/// `work(start, rows)` for each piece of `batch` rows, in order: spread over [`threads`] (the
+/// calling one included) when the whole is at least [`PARALLEL_WORK`] multiply-adds.
+fn in_pieces<T: Send>(
+    batch: usize,
+    size: usize,
+    work: impl Fn(usize, usize) -> T + Sync,
+) -> Vec<T> {
     let pieces: Vec<(usize, usize)> = (0..batch)
         .step_by(PIECE_ROWS)
         .map(|start| (start, PIECE_ROWS.min(batch - start)))
         .collect();
-    let threads = threads().min(pieces.len());
-    if threads <= 1 {
-        return pieces
-            .iter()
-            .map(|&(start, rows)| work(start, rows))
-            .collect();
-    }
+    let threads = if size >= PARALLEL_WORK {
+        threads().min(pieces.len())
+    } else {
+        1
+    };
     let (pieces, work) = (&pieces, &work);
+    let share = move |thread: usize| {
+        let mine = pieces.iter().enumerate().skip(thread).step_by(threads);
+        mine.map(|(i, &(start, rows))| (i, work(start, rows)))
+            .collect::<Vec<_>>()
+    };
     let mut done: Vec<(usize, T)> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|thread| {
-                scope.spawn(move || {
-                    let mine = pieces.iter().enumerate().skip(thread).step_by(threads);
-                    mine.map(|(i, &(start, rows))| (i, work(start, rows)))
-                        .collect::<Vec<_>>()
-                })
-            })
+        let others: Vec<_> = (1..threads)
+            .map(|t| scope.spawn(move || share(t)))
             .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
+        let mut done = share(0);
+        for handle in others {
+            done.extend(
+                handle
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e)),
+            );
+        }
+        done
     });
     done.sort_by_key(|(i, _)| *i);
     done.into_iter().map(|(_, t)| t).collect()
@@ -415,6 +426,21 @@ mod tests {
                 .expect("every parameter has a gradient");
             self.1.push(values_of(grad));
         }
+    }
+
+    #[test]
+    fn pieces_come_back_in_order_whether_run_serially_or_in_parallel() {
+        let expected: Vec<(usize, usize)> =
+            (0..15).map(|i| (i * 64, 64)).chain([(960, 40)]).collect();
+        assert_eq!(in_pieces(1000, 0, |start, rows| (start, rows)), expected);
+        assert_eq!(
+            in_pieces(1000, PARALLEL_WORK, |start, rows| (start, rows)),
+            expected
+        );
+        assert_eq!(
+            in_pieces(10, PARALLEL_WORK, |start, rows| (start, rows)),
+            [(0, 10)]
+        );
     }
 
     #[test]

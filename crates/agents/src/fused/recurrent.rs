@@ -267,8 +267,10 @@ pub(super) fn forward<C: Cell>(
     b_h: &FlexTensor,
     keep: bool,
 ) -> (FlexTensor, Vec<Tape<C>>) {
-    let batch = dims3(x)[0];
-    let pieces = in_pieces(batch, |start, rows| {
+    let [batch, len, _] = dims3(x);
+    let hidden = w_h.layout().shape()[0];
+    let size = batch * len * hidden * C::GATES * hidden;
+    let pieces = in_pieces(batch, size, |start, rows| {
         let x = x.narrow(0, start, rows);
         Tape::<C>::run(x, w_x.clone(), b_x, w_h.clone(), b_h, keep)
     });
@@ -286,8 +288,9 @@ pub(super) fn backward<C: Cell>(
     grad: &FlexTensor,
     wants_x: bool,
 ) -> [Option<FlexTensor>; 5] {
-    let batch = grad.layout().shape()[0];
-    let pieces = in_pieces(batch, |start, rows| {
+    let [batch, hidden] = [0, 1].map(|d| grad.layout().shape()[d]);
+    let size = batch * tapes.first().map_or(0, |t| t.len) * hidden * C::GATES * hidden;
+    let pieces = in_pieces(batch, size, |start, rows| {
         tapes[start / PIECE_ROWS].backward(grad.narrow(0, start, rows), wants_x)
     });
     let mut pieces = pieces.into_iter();
