@@ -13,7 +13,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 use burn::prelude::Shape;
 
-use super::simd::{map_lanes, part, sigmoid, tanh};
+use super::simd::{Lanes, map_lanes, part, sigmoid, tanh};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
@@ -94,18 +94,11 @@ impl Cell for GruCell {
         };
         let [[xr, bxr, hr, bhr], [xz, bxz, hz, bhz], [xn, bxn, hn, bhn]] = [0, 1, 2].map(blocks);
         let inputs = [xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h];
-        let step = |[xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h]: [f32; 13]| {
-            let r = sigmoid(xr + bxr + hr + bhr);
-            let z = sigmoid(xz + bxz + hz + bhz);
-            let hidden_n = hn + bhn;
-            let c = tanh(xn + bxn + r * hidden_n);
-            [(1.0 - z) * c + z * h, r, z, c, hidden_n]
-        };
         if KEEP {
             let [sr, sz, sc, shn] = split4(saved, n);
-            map_lanes(inputs, [next_h, sr, sz, sc, shn], step);
+            map_lanes::<GruStep, 13, 5>(inputs, [next_h, sr, sz, sc, shn]);
         } else {
-            map_lanes(inputs, [next_h], |x| [step(x)[0]]);
+            map_lanes::<GruStepOutput, 13, 1>(inputs, [next_h]);
         }
     }
 
@@ -126,16 +119,106 @@ impl Cell for GruCell {
         let [dxr, dxz, dxn] = split3(dgx, n);
         let [dhr, dhz, dhn] = split3(dgh, n);
         let outputs = [dxr, dxz, dxn, dhr, dhz, dhn, carried_h];
-        map_lanes(
-            [sr, sz, sc, shn, h, dh],
-            outputs,
-            |[r, z, c, hidden_n, h, g]| {
-                let dc = g * (1.0 - z) * (1.0 - c * c);
-                let dr = dc * hidden_n * r * (1.0 - r);
-                let dz = g * (h - c) * z * (1.0 - z);
-                [dr, dz, dc, dr, dz, dc * r, g * z]
-            },
-        );
+        map_lanes::<GruStepBackward, 6, 7>([sr, sz, sc, shn, h, dh], outputs);
+    }
+}
+
+// The cells' arithmetic per unit, for `map_lanes`.
+
+/// `h'`, then `r, z, n` and the hidden part of `n`.
+struct GruStep;
+
+impl Lanes<13, 5> for GruStep {
+    #[inline(always)]
+    fn apply([xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h]: [f32; 13]) -> [f32; 5] {
+        let r = sigmoid(xr + bxr + hr + bhr);
+        let z = sigmoid(xz + bxz + hz + bhz);
+        let hidden_n = hn + bhn;
+        let c = tanh(xn + bxn + r * hidden_n);
+        [(1.0 - z) * c + z * h, r, z, c, hidden_n]
+    }
+}
+
+struct GruStepOutput;
+
+impl Lanes<13, 1> for GruStepOutput {
+    #[inline(always)]
+    fn apply(x: [f32; 13]) -> [f32; 1] {
+        [GruStep::apply(x)[0]]
+    }
+}
+
+/// The x- and hidden-side pre-activation gradients of `r, z, n` and the carried `dh z`.
+struct GruStepBackward;
+
+impl Lanes<6, 7> for GruStepBackward {
+    #[inline(always)]
+    fn apply([r, z, c, hidden_n, h, g]: [f32; 6]) -> [f32; 7] {
+        let dc = g * (1.0 - z) * (1.0 - c * c);
+        let dr = dc * hidden_n * r * (1.0 - r);
+        let dz = g * (h - c) * z * (1.0 - z);
+        [dr, dz, dc, dr, dz, dc * r, g * z]
+    }
+}
+
+/// `h'` and `c'`, then `i, f, o, g`, `c` and `tanh c'`.
+struct LstmStep;
+
+impl Lanes<17, 8> for LstmStep {
+    #[inline(always)]
+    fn apply(
+        [
+            xi,
+            bxi,
+            hi,
+            bhi,
+            xf,
+            bxf,
+            hf,
+            bhf,
+            xo,
+            bxo,
+            ho,
+            bho,
+            xg,
+            bxg,
+            hg,
+            bhg,
+            c,
+        ]: [f32; 17],
+    ) -> [f32; 8] {
+        let i = sigmoid(xi + bxi + hi + bhi);
+        let f = sigmoid(xf + bxf + hf + bhf);
+        let o = sigmoid(xo + bxo + ho + bho);
+        let g = tanh(xg + bxg + hg + bhg);
+        let next_c = f * c + i * g;
+        let tc = tanh(next_c);
+        [o * tc, next_c, i, f, o, g, c, tc]
+    }
+}
+
+struct LstmStepOutput;
+
+impl Lanes<17, 2> for LstmStepOutput {
+    #[inline(always)]
+    fn apply(x: [f32; 17]) -> [f32; 2] {
+        let [h, c, ..] = LstmStep::apply(x);
+        [h, c]
+    }
+}
+
+/// The pre-activation gradients of `i, f, o, g` and the carried `dc f`.
+struct LstmStepBackward;
+
+impl Lanes<8, 5> for LstmStepBackward {
+    #[inline(always)]
+    fn apply([i, f, o, g, c, tc, dh, dc]: [f32; 8]) -> [f32; 5] {
+        let dct = dc + dh * o * (1.0 - tc * tc);
+        let da_i = dct * g * i * (1.0 - i);
+        let da_f = dct * c * f * (1.0 - f);
+        let da_o = dh * tc * o * (1.0 - o);
+        let da_g = dct * i * (1.0 - g * g);
+        [da_i, da_f, da_o, da_g, dct * f]
     }
 }
 
@@ -176,43 +259,13 @@ impl Cell for LstmCell {
         let inputs = [
             xi, bxi, hi, bhi, xf, bxf, hf, bhf, xo, bxo, ho, bho, xg, bxg, hg, bhg, c,
         ];
-        let step = |[
-            xi,
-            bxi,
-            hi,
-            bhi,
-            xf,
-            bxf,
-            hf,
-            bhf,
-            xo,
-            bxo,
-            ho,
-            bho,
-            xg,
-            bxg,
-            hg,
-            bhg,
-            c,
-        ]: [f32; 17]| {
-            let i = sigmoid(xi + bxi + hi + bhi);
-            let f = sigmoid(xf + bxf + hf + bhf);
-            let o = sigmoid(xo + bxo + ho + bho);
-            let g = tanh(xg + bxg + hg + bhg);
-            let next_c = f * c + i * g;
-            let tc = tanh(next_c);
-            [o * tc, next_c, i, f, o, g, c, tc]
-        };
         if KEEP {
             let (first, rest) = saved[..6 * n].split_at_mut(4 * n);
             let [si, sf, so, sg] = split4(first, n);
             let (sc, stc) = rest.split_at_mut(n);
-            map_lanes(inputs, [next_h, next_c, si, sf, so, sg, sc, stc], step);
+            map_lanes::<LstmStep, 17, 8>(inputs, [next_h, next_c, si, sf, so, sg, sc, stc]);
         } else {
-            map_lanes(inputs, [next_h, next_c], |x| {
-                let out = step(x);
-                [out[0], out[1]]
-            });
+            map_lanes::<LstmStepOutput, 17, 2>(inputs, [next_h, next_c]);
         }
     }
 
@@ -230,17 +283,10 @@ impl Cell for LstmCell {
         let n = dh.len();
         let [si, sf, so, sg, sc, stc] = [0, 1, 2, 3, 4, 5].map(|k| part(saved, k, n));
         let [dxi, dxf, dxo, dxg] = split4(dgx, n);
-        let [dhi, dhf, dho, dhg] = split4(dgh, n);
-        let outputs = [dxi, dxf, dxo, dxg, dhi, dhf, dho, dhg, carried_c];
-        let inputs = [si, sf, so, sg, sc, stc, dh, dc];
-        map_lanes(inputs, outputs, |[i, f, o, g, c, tc, dh, dc]| {
-            let dct = dc + dh * o * (1.0 - tc * tc);
-            let da_i = dct * g * i * (1.0 - i);
-            let da_f = dct * c * f * (1.0 - f);
-            let da_o = dh * tc * o * (1.0 - o);
-            let da_g = dct * i * (1.0 - g * g);
-            [da_i, da_f, da_o, da_g, da_i, da_f, da_o, da_g, dct * f]
-        });
+        let outputs = [dxi, dxf, dxo, dxg, carried_c];
+        map_lanes::<LstmStepBackward, 8, 5>([si, sf, so, sg, sc, stc, dh, dc], outputs);
+        // The hidden side's pre-activations are the x side's: the two projections are summed.
+        dgh[..4 * n].copy_from_slice(&dgx[..4 * n]);
         // `h` reaches the next step only through `W_h`.
         carried_h[..n].fill(0.0);
     }

@@ -32,14 +32,21 @@ pub fn tanh(x: f32) -> f32 {
     1.0 - 2.0 / (exp(2.0 * x) + 1.0)
 }
 
-/// `outputs[o][j] = f(inputs[..][j])[o]` for every `j`, eight lanes at a time through local
+/// An elementwise function of `I` inputs and `O` outputs, for [`map_lanes`]. A trait rather
+/// than a closure so that the call is always inlined: a large closure is left out of line,
+/// compiled without the SIMD instruction set of the kernel that calls it.
+pub(super) trait Lanes<const I: usize, const O: usize> {
+    /// The outputs for one position.
+    fn apply(x: [f32; I]) -> [f32; O];
+}
+
+/// `outputs[o][j] = F::apply(inputs[..][j])[o]` for every `j`, eight lanes at a time through local
 /// arrays: the compiler can then keep each lane in a vector register, which it will not do
 /// across a dozen slices it cannot prove apart.
 #[inline(always)]
-pub(super) fn map_lanes<const I: usize, const O: usize>(
+pub(super) fn map_lanes<F: Lanes<I, O>, const I: usize, const O: usize>(
     inputs: [&[f32]; I],
     mut outputs: [&mut [f32]; O],
-    f: impl Fn([f32; I]) -> [f32; O],
 ) {
     const W: usize = 8;
     let n = outputs[0].len();
@@ -48,7 +55,7 @@ pub(super) fn map_lanes<const I: usize, const O: usize>(
         let lanes: [&[f32; W]; I] = inputs.map(|s| s[j..j + W].try_into().expect("W wide"));
         let mut out = [[0.0f32; W]; O];
         for l in 0..W {
-            let v = f(lanes.map(|s| s[l]));
+            let v = F::apply(lanes.map(|s| s[l]));
             for o in 0..O {
                 out[o][l] = v[o];
             }
@@ -59,7 +66,7 @@ pub(super) fn map_lanes<const I: usize, const O: usize>(
         j += W;
     }
     for j in j..n {
-        let v = f(inputs.map(|s| s[j]));
+        let v = F::apply(inputs.map(|s| s[j]));
         for (dst, v) in outputs.iter_mut().zip(v) {
             dst[j] = v;
         }
