@@ -63,6 +63,14 @@ pub(super) struct Projections<'a> {
     b_h: &'a [f32],
 }
 
+impl<'a> Projections<'a> {
+    /// Gate `k`'s x part, its bias, its hidden part and its bias, for `n` units.
+    #[inline(always)]
+    fn gate(&self, k: usize, n: usize) -> [&'a [f32]; 4] {
+        [self.gx, self.b_x, self.gh, self.b_h].map(|v| part(v, k, n))
+    }
+}
+
 /// The GRU of Burn's default (and cuDNN's): reset gate after the hidden matmul, gates in the
 /// order reset, update, new. `h' = (1 - z) n + z h`, `r, z = sigmoid(x + h parts)`,
 /// `n = tanh(x_n + r (W_hn h + b_hn))`.
@@ -84,15 +92,8 @@ impl Cell for GruCell {
         saved: &mut [f32],
     ) {
         let n = h.len();
-        let blocks = |k| {
-            [
-                part(p.gx, k, n),
-                part(p.b_x, k, n),
-                part(p.gh, k, n),
-                part(p.b_h, k, n),
-            ]
-        };
-        let [[xr, bxr, hr, bhr], [xz, bxz, hz, bhz], [xn, bxn, hn, bhn]] = [0, 1, 2].map(blocks);
+        let [[xr, bxr, hr, bhr], [xz, bxz, hz, bhz], [xn, bxn, hn, bhn]] =
+            [0, 1, 2].map(|k| p.gate(k, n));
         let inputs = [xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h];
         if KEEP {
             let [sr, sz, sc, shn] = split4(saved, n);
@@ -242,20 +243,12 @@ impl Cell for LstmCell {
         saved: &mut [f32],
     ) {
         let n = h.len();
-        let blocks = |k| {
-            [
-                part(p.gx, k, n),
-                part(p.b_x, k, n),
-                part(p.gh, k, n),
-                part(p.b_h, k, n),
-            ]
-        };
         let [
             [xi, bxi, hi, bhi],
             [xf, bxf, hf, bhf],
             [xo, bxo, ho, bho],
             [xg, bxg, hg, bhg],
-        ] = [0, 1, 2, 3].map(blocks);
+        ] = [0, 1, 2, 3].map(|k| p.gate(k, n));
         let inputs = [
             xi, bxi, hi, bhi, xf, bxf, hf, bhf, xo, bxo, ho, bho, xg, bxg, hg, bhg, c,
         ];
