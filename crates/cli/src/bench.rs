@@ -20,6 +20,19 @@ pub enum BenchCommand {
     Agents(AgentsArgs),
     /// Metric points the server ingests per second, and the time to read a long series back.
     Ingest(crate::platform::IngestArgs),
+    /// The memory a replay buffer filled by random actions takes, against the windows it
+    /// stands for.
+    Replay(ReplayArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// Environment to step (its window length L is the id's).
+    #[arg(long, default_value = "POFlowers320-v0")]
+    env: String,
+    /// Transitions to store.
+    #[arg(long, default_value_t = 400_000)]
+    steps: usize,
 }
 
 #[derive(Debug, Args)]
@@ -69,7 +82,80 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Agents(args) => agents(args),
         BenchCommand::Ingest(args) => crate::platform::bench_ingest(args),
+        BenchCommand::Replay(args) => replay(args),
     }
+}
+
+/// Fills a replay buffer with `args.steps` transitions of random actions and prints its
+/// resident memory: the buffer keeps each frame once and cuts windows out when sampling, so it
+/// grows with steps x H, not steps x L x H.
+fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    let registry = Registry::standard();
+    let spec = registry.spec(&args.env)?;
+    let env = registry.make(&spec.id)?;
+    let (obs, action, len) = (
+        env.observation_space().dim(),
+        env.action_space().dim(),
+        spec.seq_length,
+    );
+    let before = resident_bytes()?;
+    let mut episode = Episode {
+        env,
+        window: Window::new(len, obs),
+    };
+    let mut replay = ReplayBuffer::new(len, obs, action, None);
+    let first = episode.env.reset(Some(0))?;
+    episode.window.reset(first);
+    replay.start_episode(first);
+    let (mut random, mut act) = (RandomController::new(0), vec![0.0; action]);
+    let started = Instant::now();
+    for _ in 0..args.steps {
+        polab_envs::Controller::act(&mut random, &episode.window, &mut act);
+        episode.step(&act, &mut replay)?;
+    }
+    let filled = started.elapsed();
+    let grown = resident_bytes()?.saturating_sub(before);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(0);
+    let started = Instant::now();
+    let batch = replay.sample(256, &mut rng);
+    let sampled = started.elapsed();
+    let mib = |bytes: f64| bytes / (1024.0 * 1024.0);
+    let frame_bytes = (replay.frames() * obs * 4) as f64;
+    let windows_bytes = (replay.len() * 2 * len * obs * 4) as f64;
+    println!(
+        "{} (L = {len}, H = {obs}, |A| = {action}): {} transitions, {} frames stored in {:.1} s",
+        spec.id,
+        replay.len(),
+        replay.frames(),
+        filled.as_secs_f64()
+    );
+    println!(
+        "resident memory grew by {:.1} MiB ({:.0} bytes per transition); the frames alone are \
+         {:.1} MiB; storing each transition's window and next window would take {:.1} MiB",
+        mib(grown as f64),
+        grown as f64 / replay.len() as f64,
+        mib(frame_bytes),
+        mib(windows_bytes)
+    );
+    println!(
+        "a batch of {} windows ({} x {len} x {obs}) is cut out in {:.1} ms",
+        batch.size,
+        batch.size,
+        sampled.as_secs_f64() * 1e3
+    );
+    Ok(())
+}
+
+/// This process's resident memory, from `/proc/self/statm` (Linux, pages of 4 KiB).
+fn resident_bytes() -> anyhow::Result<usize> {
+    let statm = std::fs::read_to_string("/proc/self/statm")
+        .context("reading /proc/self/statm (resident memory is measured on Linux only)")?;
+    let pages: usize = statm
+        .split_whitespace()
+        .nth(1)
+        .and_then(|p| p.parse().ok())
+        .context("/proc/self/statm has no resident page count")?;
+    Ok(pages * 4096)
 }
 
 /// What one cell measured.
@@ -169,7 +255,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                     let line = serde_json::json!({
                         "impl": "polab",
                         "env": spec.id,
-                        "threads": 1,
+                        "threads": polab_agents::fused::threads(),
                         "encoder": name,
                         "L": len,
                         "constrained": constrained,
