@@ -6,8 +6,8 @@
 //! grows with L^2; its attention is five passes over tracked `[B, C, L, L]` tensors and a
 //! thousand tiny batched matmuls. The encoders need only the last state and one small head
 //! dimension, so here each layer is one operation with its own backward (a Burn backend
-//! extension): see [`recurrent`] and [`attention`]. Every kernel splits the batch into pieces of
-//! rows run on every core, and its elementwise arithmetic vectorises ([`simd`]).
+//! extension): see [`recurrent`] and [`attention`]. Large operations split the batch into
+//! pieces of rows run on every core, and the elementwise arithmetic vectorises ([`simd`]).
 //!
 //! The layers keep Burn's parameters (and so its initialisation and checkpoints); only the
 //! arithmetic is new. They run on the flex backend, plain or under autodiff; other backends
