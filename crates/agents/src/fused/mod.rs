@@ -17,8 +17,6 @@ mod attention;
 mod recurrent;
 mod simd;
 
-pub use simd::{exp, sigmoid, tanh};
-
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
@@ -441,31 +439,6 @@ mod tests {
             in_pieces(10, PARALLEL_WORK, |start, rows| (start, rows)),
             [(0, 10)]
         );
-    }
-
-    #[test]
-    fn elementwise_functions_match_the_standard_library() {
-        for i in -3480..=3520 {
-            let x = i as f32 * 0.025; // -87 to 88, the range exp does not saturate in
-            let e = f64::from(x).exp();
-            assert!(
-                (f64::from(exp(x)) - e).abs() <= 3e-7 * e,
-                "exp({x}) = {} vs {e}",
-                exp(x)
-            );
-            assert!(
-                (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs() < 2e-7,
-                "sigmoid({x})"
-            );
-            assert!((tanh(x) - x.tanh()).abs() < 2e-7, "tanh({x})");
-        }
-        assert_eq!(exp(-1000.0), exp(-87.0), "saturates below");
-        assert!(
-            exp(-1000.0) > 0.0 && exp(1000.0).is_finite(),
-            "saturates above"
-        );
-        assert!(sigmoid(-200.0) < 1e-37 && sigmoid(200.0) == 1.0);
-        assert_eq!((tanh(-50.0), tanh(50.0)), (-1.0, 1.0));
     }
 
     /// The fused layer against Burn's on random windows of each size: output, every

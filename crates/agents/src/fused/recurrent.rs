@@ -18,7 +18,7 @@ use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
 /// `gx = x W_x` and `gh = h W_h` come without their biases, `GATES` blocks of `H` each.
-pub(super) trait Cell: Copy + Default + Debug + Send + Sync + 'static {
+pub(super) trait Cell: Copy + Debug + Send + Sync + 'static {
     /// Blocks of the projections.
     const GATES: usize;
     /// Values per unit the backward pass needs from a step.
@@ -74,7 +74,7 @@ impl<'a> Projections<'a> {
 /// The GRU of Burn's default (and cuDNN's): reset gate after the hidden matmul, gates in the
 /// order reset, update, new. `h' = (1 - z) n + z h`, `r, z = sigmoid(x + h parts)`,
 /// `n = tanh(x_n + r (W_hn h + b_hn))`.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub(super) struct GruCell;
 
 impl Cell for GruCell {
@@ -225,7 +225,7 @@ impl Lanes<8, 5> for LstmStepBackward {
 
 /// Burn's LSTM (no peepholes, separate forget gate, no clipping), gates in the order input,
 /// forget, output, cell: `c' = f c + i g`, `h' = o tanh(c')`.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub(super) struct LstmCell;
 
 impl Cell for LstmCell {
