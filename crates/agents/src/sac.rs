@@ -2,6 +2,7 @@
 //! cost critics and a Lagrange multiplier sigma on the cost constraint.
 
 use std::path::Path;
+use std::sync::mpsc;
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
@@ -410,6 +411,7 @@ impl Sac {
         let gamma = self.config.gamma;
         let lr = self.config.learning_rate;
         let alpha = self.alpha.value();
+        let updates = self.updates;
         let window = self.window_tensor(&batch.windows, rows);
         let next_window = self.window_tensor(&batch.next_windows, rows);
         let action = Tensor::from_data(
@@ -417,131 +419,132 @@ impl Sac {
             &self.device,
         );
         let not_done = self.column(&batch.not_done);
-        let check = |which: &'static str, value: f64, update: u64| {
-            if value.is_finite() {
-                Ok(value)
-            } else {
-                Err(UpdateError::NonFiniteLoss {
-                    which,
-                    value,
-                    update,
+        let rewards = self.column(&batch.rewards);
+        let costs = self.column(&batch.costs);
+        let next_noise = self.noise(rows, rng);
+        let actor_noise = self.noise(rows, rng);
+
+        // The three losses share no tracked tensor (the actor's sees frozen critics and detached
+        // features), so each is built and differentiated on a thread of its own: the critics',
+        // the cost critics' and, on this one, the actor's. Channels carry what one needs of
+        // another: the next actions for the cost targets, the critics' window features for the
+        // actor's loss. Nothing is stepped until every loss is known to be finite.
+        let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
+        let safety = self.safety.as_ref();
+        let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
+        let (critic_step, cost_step, actor_step) = std::thread::scope(|s| {
+            let (next_tx, next_rx) = mpsc::channel();
+            let (features_tx, features_rx) = mpsc::channel();
+            let (cost_features_tx, cost_features_rx) = mpsc::channel();
+            let critic_step = s.spawn(move || {
+                td_step(
+                    critic,
+                    window,
+                    action,
+                    &features_tx,
+                    "critic",
+                    updates,
+                    || {
+                        // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') -
+                        // alpha log pi(a'|s')), a' ~ pi(s'). A truncated step keeps not_done = 1:
+                        // its s' is a real state to bootstrap from.
+                        let next = actor.valid().sample(next_window.clone(), next_noise);
+                        if safety.is_some() {
+                            next_tx
+                                .send(next.action.clone())
+                                .expect("the cost critics' thread waits for the next actions");
+                        }
+                        let (t1, t2) = target.forward(next_window.clone(), next.action);
+                        let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
+                        rewards + not_done.clone() * soft_next * gamma
+                    },
+                )
+            });
+            // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
+            // about cost as the thesis's negated "safety bonus" with clipped double Q is.
+            let cost_step = safety.map(|safety| {
+                s.spawn(move || {
+                    td_step(
+                        &safety.critic,
+                        window,
+                        action,
+                        &cost_features_tx,
+                        "cost critic",
+                        updates,
+                        || {
+                            let next_action = next_rx
+                                .recv()
+                                .expect("the critics' thread sends the next actions first");
+                            let (c1, c2) = safety.target.forward(next_window.clone(), next_action);
+                            costs + not_done.clone() * c1.max_pair(c2) * gamma
+                        },
+                    )
                 })
-            }
-        };
+            });
+            let actor_step = actor_step(
+                actor,
+                critic,
+                safety,
+                window,
+                actor_noise,
+                alpha,
+                &features_rx,
+                &cost_features_rx,
+                updates,
+            );
+            let joined = |handle: std::thread::ScopedJoinHandle<'_, _>| {
+                handle
+                    .join()
+                    .unwrap_or_else(|e| std::panic::resume_unwind(e))
+            };
+            (joined(critic_step), cost_step.map(joined), actor_step)
+        });
+        let (q_loss, critic_grads) = critic_step?;
+        let (cost_q_loss, cost_grads) = cost_step.transpose()?.unzip();
+        let actor_step = actor_step?;
 
-        // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') - alpha log pi(a'|s')),
-        // a' ~ pi(s'). A truncated step keeps not_done = 1: its s' is a real state to bootstrap from.
-        let next = self
-            .actor
-            .valid()
-            .sample(next_window.clone(), self.noise(rows, rng));
-        let (t1, t2) = self
-            .target
-            .forward(next_window.clone(), next.action.clone());
-        let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
-        let y = self.column(&batch.rewards) + not_done.clone() * soft_next * gamma;
-
-        // Critic loss: mean squared TD error of both Q networks.
-        let features = self.critic.features(window.clone().autodiff());
-        let (q1, q2) = self
-            .critic
-            .heads(features.clone(), action.clone().autodiff());
-        let y = y.autodiff();
-        let q_loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
-        let q_loss_value = check("critic", scalar(&q_loss), self.updates)?;
-
-        // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic about cost
-        // as the thesis's negated "safety bonus" with clipped double Q is.
-        let cost_step = match &self.safety {
-            Some(safety) => {
-                let (c1, c2) = safety.target.forward(next_window, next.action);
-                let yc =
-                    (self.column(&batch.costs) + not_done * c1.max_pair(c2) * gamma).autodiff();
-                let features = safety.critic.features(window.clone().autodiff());
-                let (qc1, qc2) = safety.critic.heads(features.clone(), action.autodiff());
-                let loss =
-                    (qc1 - yc.clone()).powi_scalar(2).mean() + (qc2 - yc).powi_scalar(2).mean();
-                let value = check("cost critic", scalar(&loss), self.updates)?;
-                Some((loss, value, features))
-            }
-            None => None,
-        };
-
-        // Actor loss (equation 5.9): alpha log pi - min Q + sigma max Qc, with frozen critics
-        // (their gradients flow to the action, not to their weights), whose sequence features
-        // of the window are those of the critic losses above, detached.
-        let detached = |features: &[Tensor<2>; 2]| features.clone().map(Tensor::detach);
-        let sample = self
-            .actor
-            .sample(window.autodiff(), self.noise(rows, rng).autodiff());
-        let (p1, p2) = self
-            .critic
-            .clone()
-            .no_grad()
-            .heads(detached(&features), sample.action.clone());
-        let q_pi = p1.min_pair(p2);
-        let mut actor_loss = sample.log_prob.clone() * alpha - q_pi.clone();
-        let cost_pi = self
+        // Every loss is finite: apply the steps, each network's on its own thread as well.
+        let tau = self.config.tau;
+        let threshold = self
             .safety
             .as_ref()
-            .zip(cost_step.as_ref())
-            .map(|(safety, step)| {
-                let (c1, c2) = safety
-                    .critic
-                    .clone()
-                    .no_grad()
-                    .heads(detached(&step.2), sample.action.clone());
-                c1.max_pair(c2)
+            .map(|s| self.cost_threshold(s.limit, step));
+        let (actor, actor_optim) = (&mut self.actor, &mut self.actor_optim);
+        let (critic, critic_optim, target) =
+            (&mut self.critic, &mut self.critic_optim, &mut self.target);
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                *critic = critic_optim.step(lr, critic.clone(), critic_grads);
+                *target = polyak(target.clone(), critic, tau);
             });
-        if let (Some(cost_pi), Some(safety)) = (&cost_pi, &self.safety) {
-            actor_loss = actor_loss + cost_pi.clone() * safety.sigma.value();
-        }
-        let actor_loss = actor_loss.mean();
-        let actor_loss_value = check("actor", scalar(&actor_loss), self.updates)?;
-
-        // Every loss is finite: apply the steps.
-        let grads = GradientsParams::from_grads(q_loss.backward(), &self.critic);
-        self.critic = self.critic_optim.step(lr, self.critic.clone(), grads);
-        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
-        self.actor = self.actor_optim.step(lr, self.actor.clone(), grads);
-
-        let mean_log_prob = scalar(&sample.log_prob.mean());
+            if let (Some(safety), Some(grads)) = (self.safety.as_mut(), cost_grads) {
+                s.spawn(move || {
+                    safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
+                    safety.target = polyak(safety.target.clone(), &safety.critic, tau);
+                });
+            }
+            *actor = actor_optim.step(lr, actor.clone(), actor_step.grads);
+        });
         self.alpha
-            .update(mean_log_prob, self.config.alpha_learning_rate);
-        self.target = polyak(
-            std::mem::replace(&mut self.target, self.critic.valid()),
-            &self.critic,
-            self.config.tau,
-        );
+            .update(actor_step.mean_log_prob, self.config.alpha_learning_rate);
 
         let mut stats = UpdateStats {
-            q_loss: q_loss_value,
-            actor_loss: actor_loss_value,
-            entropy: -mean_log_prob,
+            q_loss,
+            actor_loss: actor_step.loss,
+            entropy: -actor_step.mean_log_prob,
             alpha: self.alpha.value(),
-            q_mean: scalar(&q_pi.mean()),
+            q_mean: actor_step.q_mean,
             ..UpdateStats::default()
         };
-        if let (Some((loss, value, _)), Some(cost_pi)) = (cost_step, cost_pi) {
-            let threshold = self
-                .safety
-                .as_ref()
-                .map_or(0.0, |s| self.cost_threshold(s.limit, step));
-            let safety = self
-                .safety
-                .as_mut()
-                .expect("cost critics exist under a cost limit");
-            let grads = GradientsParams::from_grads(loss.backward(), &safety.critic);
-            safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
-            let cost_q_mean = scalar(&cost_pi.mean());
+        if let (Some(safety), Some(value), Some(cost_q_mean), Some(threshold)) = (
+            self.safety.as_mut(),
+            cost_q_loss,
+            actor_step.cost_q_mean,
+            threshold,
+        ) {
             safety
                 .sigma
                 .update(cost_q_mean, threshold, self.config.sigma_learning_rate);
-            safety.target = polyak(
-                std::mem::replace(&mut safety.target, safety.critic.valid()),
-                &safety.critic,
-                self.config.tau,
-            );
             stats.cost_q_loss = value;
             stats.cost_q_mean = cost_q_mean;
             stats.cost_threshold = threshold;
@@ -550,6 +553,96 @@ impl Sac {
         self.updates += 1;
         Ok(stats)
     }
+}
+
+/// `Err` naming the loss when `value` is not finite.
+fn finite(which: &'static str, value: f64, update: u64) -> Result<f64, UpdateError> {
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(UpdateError::NonFiniteLoss {
+            which,
+            value,
+            update,
+        })
+    }
+}
+
+/// A twin critic's loss, the mean squared TD error of both networks against the targets
+/// `y()`, and its gradients. The critics' features of the window go to the actor's thread
+/// first, detached, so that its loss need not wait for the targets.
+fn td_step(
+    critic: &TwinQ,
+    window: &Tensor<3>,
+    action: &Tensor<2>,
+    features_to_actor: &mpsc::Sender<[Tensor<2>; 2]>,
+    which: &'static str,
+    update: u64,
+    y: impl FnOnce() -> Tensor<2>,
+) -> Result<(f64, GradientsParams), UpdateError> {
+    let features = critic.features(window.clone().autodiff());
+    features_to_actor
+        .send(features.clone().map(Tensor::detach))
+        .expect("the actor's thread waits for the critics' features");
+    let y = y().autodiff();
+    let (q1, q2) = critic.heads(features, action.clone().autodiff());
+    let loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
+    let value = finite(which, scalar(&loss), update)?;
+    Ok((value, GradientsParams::from_grads(loss.backward(), critic)))
+}
+
+/// The actor's loss and what the duals need of it, computed before any network steps.
+struct ActorStep {
+    loss: f64,
+    grads: GradientsParams,
+    mean_log_prob: f64,
+    q_mean: f64,
+    cost_q_mean: Option<f64>,
+}
+
+/// The actor's loss (equation 5.9), `alpha log pi - min Q + sigma max Qc`, with frozen critics
+/// (their gradients flow to the action, not to their weights) over the window features the
+/// critics' threads send, and its gradients.
+#[allow(clippy::too_many_arguments)]
+fn actor_step(
+    actor: &Actor,
+    critic: &TwinQ,
+    safety: Option<&Safety>,
+    window: &Tensor<3>,
+    noise: Tensor<2>,
+    alpha: f64,
+    features: &mpsc::Receiver<[Tensor<2>; 2]>,
+    cost_features: &mpsc::Receiver<[Tensor<2>; 2]>,
+    update: u64,
+) -> Result<ActorStep, UpdateError> {
+    let received = "the critics' threads send their features";
+    let sample = actor.sample(window.clone().autodiff(), noise.autodiff());
+    let (p1, p2) = critic
+        .clone()
+        .no_grad()
+        .heads(features.recv().expect(received), sample.action.clone());
+    let q_pi = p1.min_pair(p2);
+    let mut loss = sample.log_prob.clone() * alpha - q_pi.clone();
+    let cost_pi = safety.map(|safety| {
+        let (c1, c2) = safety
+            .critic
+            .clone()
+            .no_grad()
+            .heads(cost_features.recv().expect(received), sample.action.clone());
+        (c1.max_pair(c2), safety.sigma.value())
+    });
+    if let Some((cost_pi, sigma)) = &cost_pi {
+        loss = loss + cost_pi.clone() * *sigma;
+    }
+    let loss = loss.mean();
+    let value = finite("actor", scalar(&loss), update)?;
+    Ok(ActorStep {
+        loss: value,
+        grads: GradientsParams::from_grads(loss.backward(), actor),
+        mean_log_prob: scalar(&sample.log_prob.mean()),
+        q_mean: scalar(&q_pi.mean()),
+        cost_q_mean: cost_pi.map(|(c, _)| scalar(&c.mean())),
+    })
 }
 
 /// `module` with every parameter drawn now. Burn initialises parameters lazily, at first use,

@@ -7,7 +7,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp, fold_lanes};
+use super::simd::{dot, exp, fold_lanes, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -23,7 +23,7 @@ pub(super) fn attention_forward(
         let qkv = qkv.narrow(0, start, rows);
         let mut out = vec![0.0; rows * len * heads * dim];
         let mut probs = vec![0.0; rows * heads * len * len];
-        pulp::Arch::new().dispatch(AttentionRows {
+        vectorized(AttentionRows {
             qkv: &values(&qkv),
             len,
             heads,
@@ -52,7 +52,7 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
         let tape = &tapes[start / PIECE_ROWS];
         let [_, len, width] = dims3(&tape.qkv);
         let mut dqkv = vec![0.0; rows * len * width];
-        pulp::Arch::new().dispatch(AttentionRowsBackward {
+        vectorized(AttentionRowsBackward {
             qkv: &values(&tape.qkv),
             probs: &values(&tape.probs),
             dout: &values(&grad.narrow(0, start, rows)),

@@ -13,7 +13,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 use burn::prelude::Shape;
 
-use super::simd::{Lanes, map_lanes, part, sigmoid, tanh};
+use super::simd::{Lanes, map_lanes, part, sigmoid, tanh, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
@@ -388,7 +388,6 @@ impl<C: Cell> Tape<C> {
         let mut saved = vec![0.0; if keep { len * rows * C::SAVED } else { 0 }];
         let mut h = tensor(vec![0.0; rows], [batch, hidden]);
         let mut c = vec![0.0; cells];
-        let arch = pulp::Arch::new();
         for t in 0..len {
             let gh = Flex::float_matmul(h.clone(), w_h.clone());
             let (gh, h_now) = (values(&gh), values(&h));
@@ -397,7 +396,7 @@ impl<C: Cell> Tape<C> {
             }
             let (mut next_h, mut next_c) = (vec![0.0; rows], vec![0.0; cells]);
             let step_saved = rows * C::SAVED;
-            arch.dispatch(ForwardStep::<C> {
+            vectorized(ForwardStep::<C> {
                 hidden,
                 len,
                 t,
@@ -441,12 +440,11 @@ impl<C: Cell> Tape<C> {
         let mut dgh = vec![0.0; len * batch * width];
         let (mut dh, mut dc) = (values(&grad).to_vec(), vec![0.0; cells]);
         let (states, saved) = (values(&self.states), values(&self.saved));
-        let arch = pulp::Arch::new();
         for t in (0..len).rev() {
             let (mut carried_h, mut carried_c) = (vec![0.0; rows], vec![0.0; cells]);
             let step_saved = rows * C::SAVED;
             let step_dgh = &mut dgh[t * batch * width..][..batch * width];
-            arch.dispatch(BackwardStep::<C> {
+            vectorized(BackwardStep::<C> {
                 hidden,
                 len,
                 t,

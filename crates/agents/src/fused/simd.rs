@@ -2,6 +2,17 @@
 //! that the compiler keeps lanes in vector registers. Callers run these inside a
 //! [`pulp::WithSimd`] kernel, which pulp compiles for the widest instruction set the CPU has.
 
+/// Runs `kernel` compiled for AVX2 and FMA where the CPU has them, else for the widest
+/// instruction set it has. The kernels' loops are shaped for eight lanes: under AVX-512 their
+/// windows of 40 left a slow remainder, and attention ran 10% slower.
+pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = pulp::x86::V3::try_new() {
+        return pulp::Simd::vectorize(simd, kernel);
+    }
+    pulp::Arch::new().dispatch(kernel)
+}
+
 /// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
 /// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`);
 /// within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
