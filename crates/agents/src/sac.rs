@@ -11,7 +11,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::duals::{Alpha, CostLimitSchedule, Sigma, discounted_limit};
-use crate::encoder::EncoderConfig;
+use crate::encoder::{EncoderConfig, EncoderKind};
 use crate::networks::{Actor, TwinQ};
 use crate::replay::Batch;
 use crate::target::polyak;
@@ -425,10 +425,15 @@ impl Sac {
         let actor_noise = self.noise(rows, rng);
 
         // The three losses share no tracked tensor (the actor's sees frozen critics and detached
-        // features), so each is built and differentiated on a thread of its own: the critics',
-        // the cost critics' and, on this one, the actor's. Channels carry what one needs of
-        // another: the next actions for the cost targets, the critics' window features for the
-        // actor's loss. Nothing is stepped until every loss is known to be finite.
+        // features), so each is built and differentiated on a thread of its own, and under a
+        // sequence layer the targets on a fourth: the critics' loss needs them last. (The
+        // MLP's targets are too small for that: a third thread on two cores made its update
+        // 20% slower, time slices being as long as the update.) Channels carry what one needs
+        // of another: the next actions for the cost targets, the critics' window features for
+        // the actor's loss. With one thread allowed the same tasks run in turn, each channel's
+        // sender first. Nothing is stepped until every loss is known to be finite.
+        let parallel = crate::fused::threads() > 1;
+        let targets_apart = parallel && self.config.encoder.kind != EncoderKind::Mlp;
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();
         let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
@@ -436,7 +441,27 @@ impl Sac {
             let (next_tx, next_rx) = mpsc::channel();
             let (features_tx, features_rx) = mpsc::channel();
             let (cost_features_tx, cost_features_rx) = mpsc::channel();
-            let critic_step = s.spawn(move || {
+            // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') - alpha
+            // log pi(a'|s')), a' ~ pi(s'). A truncated step keeps not_done = 1: its s' is a
+            // real state to bootstrap from.
+            let targets = move || {
+                let next = actor.valid().sample(next_window.clone(), next_noise);
+                if safety.is_some() {
+                    next_tx
+                        .send(next.action.clone())
+                        .expect("the cost critics' task waits for the next actions");
+                }
+                let (t1, t2) = target.forward(next_window.clone(), next.action);
+                let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
+                rewards + not_done.clone() * soft_next * gamma
+            };
+            let targets: Box<dyn FnOnce() -> Tensor<2> + Send> = if targets_apart {
+                let task = Task::start(s, true, targets);
+                Box::new(move || task.join())
+            } else {
+                Box::new(targets)
+            };
+            let critic_step = Task::start(s, parallel, move || {
                 td_step(
                     critic,
                     window,
@@ -444,26 +469,13 @@ impl Sac {
                     &features_tx,
                     "critic",
                     updates,
-                    || {
-                        // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') -
-                        // alpha log pi(a'|s')), a' ~ pi(s'). A truncated step keeps not_done = 1:
-                        // its s' is a real state to bootstrap from.
-                        let next = actor.valid().sample(next_window.clone(), next_noise);
-                        if safety.is_some() {
-                            next_tx
-                                .send(next.action.clone())
-                                .expect("the cost critics' thread waits for the next actions");
-                        }
-                        let (t1, t2) = target.forward(next_window.clone(), next.action);
-                        let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
-                        rewards + not_done.clone() * soft_next * gamma
-                    },
+                    targets,
                 )
             });
             // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
             // about cost as the thesis's negated "safety bonus" with clipped double Q is.
             let cost_step = safety.map(|safety| {
-                s.spawn(move || {
+                Task::start(s, parallel, move || {
                     td_step(
                         &safety.critic,
                         window,
@@ -474,7 +486,7 @@ impl Sac {
                         || {
                             let next_action = next_rx
                                 .recv()
-                                .expect("the critics' thread sends the next actions first");
+                                .expect("the targets' task sends the next actions");
                             let (c1, c2) = safety.target.forward(next_window.clone(), next_action);
                             costs + not_done.clone() * c1.max_pair(c2) * gamma
                         },
@@ -492,12 +504,7 @@ impl Sac {
                 &cost_features_rx,
                 updates,
             );
-            let joined = |handle: std::thread::ScopedJoinHandle<'_, _>| {
-                handle
-                    .join()
-                    .unwrap_or_else(|e| std::panic::resume_unwind(e))
-            };
-            (joined(critic_step), cost_step.map(joined), actor_step)
+            (critic_step.join(), cost_step.map(Task::join), actor_step)
         });
         let (q_loss, critic_grads) = critic_step?;
         let (cost_q_loss, cost_grads) = cost_step.transpose()?.unzip();
@@ -513,17 +520,19 @@ impl Sac {
         let (critic, critic_optim, target) =
             (&mut self.critic, &mut self.critic_optim, &mut self.target);
         std::thread::scope(|s| {
-            s.spawn(|| {
+            let critic = Task::start(s, parallel, || {
                 *critic = critic_optim.step(lr, critic.clone(), critic_grads);
                 *target = polyak(target.clone(), critic, tau);
             });
-            if let (Some(safety), Some(grads)) = (self.safety.as_mut(), cost_grads) {
-                s.spawn(move || {
+            let cost = self.safety.as_mut().zip(cost_grads).map(|(safety, grads)| {
+                Task::start(s, parallel, move || {
                     safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
                     safety.target = polyak(safety.target.clone(), &safety.critic, tau);
-                });
-            }
+                })
+            });
             *actor = actor_optim.step(lr, actor.clone(), actor_step.grads);
+            critic.join();
+            cost.map(Task::join);
         });
         self.alpha
             .update(actor_step.mean_log_prob, self.config.alpha_learning_rate);
@@ -555,6 +564,36 @@ impl Sac {
     }
 }
 
+/// A part of an update on a scoped thread of its own, or done at once on this one when the
+/// process keeps to one thread (`POLAB_THREADS=1`, as a worker running one job per core does).
+enum Task<'scope, T> {
+    Running(std::thread::ScopedJoinHandle<'scope, T>),
+    Done(T),
+}
+
+impl<'scope, T: Send + 'scope> Task<'scope, T> {
+    fn start<'env>(
+        scope: &'scope std::thread::Scope<'scope, 'env>,
+        parallel: bool,
+        work: impl FnOnce() -> T + Send + 'scope,
+    ) -> Self {
+        if parallel {
+            Self::Running(scope.spawn(work))
+        } else {
+            Self::Done(work())
+        }
+    }
+
+    fn join(self) -> T {
+        match self {
+            Self::Running(handle) => handle
+                .join()
+                .unwrap_or_else(|e| std::panic::resume_unwind(e)),
+            Self::Done(value) => value,
+        }
+    }
+}
+
 /// `Err` naming the loss when `value` is not finite.
 fn finite(which: &'static str, value: f64, update: u64) -> Result<f64, UpdateError> {
     if value.is_finite() {
@@ -569,8 +608,9 @@ fn finite(which: &'static str, value: f64, update: u64) -> Result<f64, UpdateErr
 }
 
 /// A twin critic's loss, the mean squared TD error of both networks against the targets
-/// `y()`, and its gradients. The critics' features of the window go to the actor's thread
-/// first, detached, so that its loss need not wait for the targets.
+/// `y()`, and its gradients. The critics' features of the window go to the actor's task
+/// first, detached, and the estimates are made before the targets are asked for, so that
+/// neither the actor's loss nor this one waits for the targets longer than it must.
 fn td_step(
     critic: &TwinQ,
     window: &Tensor<3>,
@@ -584,8 +624,8 @@ fn td_step(
     features_to_actor
         .send(features.clone().map(Tensor::detach))
         .expect("the actor's thread waits for the critics' features");
-    let y = y().autodiff();
     let (q1, q2) = critic.heads(features, action.clone().autodiff());
+    let y = y().autodiff();
     let loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
     let value = finite(which, scalar(&loss), update)?;
     Ok((value, GradientsParams::from_grads(loss.backward(), critic)))

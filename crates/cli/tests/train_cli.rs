@@ -88,6 +88,58 @@ fn train_writes_metrics_and_a_checkpoint_and_resume_continues_the_files() {
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
+/// The rows of `epochs.csv` without the columns that measure time, then `episodes.csv`.
+fn timeless_rows(dir: &Path) -> Vec<String> {
+    let epochs = epoch_rows(dir);
+    let header: Vec<&str> = epochs[0].split(',').collect();
+    let timed = ["wall_time", "steps_per_second"].map(|c| header.iter().position(|h| *h == c));
+    assert!(timed.iter().all(Option::is_some), "{header:?}");
+    let mut rows: Vec<String> = epochs
+        .iter()
+        .map(|row| {
+            let values = row.split(',').enumerate();
+            let timeless = values.filter(|(i, _)| !timed.contains(&Some(*i)));
+            timeless.map(|(_, v)| v).collect::<Vec<_>>().join(",")
+        })
+        .collect();
+    let episodes = std::fs::read_to_string(dir.join("episodes.csv")).expect("episodes.csv");
+    rows.extend(episodes.lines().map(str::to_owned));
+    rows
+}
+
+#[test]
+fn a_run_on_one_thread_equals_the_run_on_several() {
+    // Constrained attention: the update's four tasks (targets, critics, cost critics, actor)
+    // run on threads of their own, or in turn on one.
+    let dir = scratch("threads");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let config = dir.join("attention.toml");
+    let text = "env = \"POPendulumCost-v0\"\nsteps = 120\nepoch_length = 60\npretrain_steps = 30\n\
+                eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 20\n\
+                [agent]\nbatch_size = 8\ncost_limit = 1.0\n[agent.encoder]\nkind = \"attention\"\n\
+                hidden = 8\nlayers = 1\nheads = 2\n";
+    std::fs::write(&config, text).expect("config");
+    let runs: Vec<Vec<String>> = ["1", "3"]
+        .iter()
+        .map(|threads| {
+            let out = dir.join(format!("threads-{threads}"));
+            let run = Command::new(env!("CARGO_BIN_EXE_polab"))
+                .args(["train", "--seed", "5", "--config"])
+                .arg(&config)
+                .arg("--out")
+                .arg(&out)
+                .env("POLAB_THREADS", threads)
+                .output()
+                .expect("polab runs");
+            assert!(run.status.success(), "{}", stderr(&run));
+            timeless_rows(&out)
+        })
+        .collect();
+    assert!(runs[0].len() > 5, "epochs and episodes: {:?}", runs[0]);
+    assert_eq!(runs[0], runs[1]);
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
 #[test]
 fn bad_settings_are_clear_errors() {
     let dir = scratch("bad");
