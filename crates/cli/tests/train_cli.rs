@@ -20,16 +20,21 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-fn write_config(dir: &Path, steps: u64) -> PathBuf {
+/// `text` as the file `name` in `dir`, made if need be.
+fn config_file(dir: &Path, name: &str, text: &str) -> PathBuf {
     std::fs::create_dir_all(dir).expect("dir");
-    let path = dir.join("tiny.toml");
+    let path = dir.join(name);
+    std::fs::write(&path, text).expect("config");
+    path
+}
+
+fn write_config(dir: &Path, steps: u64) -> PathBuf {
     let text = format!(
         "env = \"POPendulum-v0\"\nsteps = {steps}\nepoch_length = 60\npretrain_steps = 30\neval_episodes = 1\n\
          final_eval_episodes = 2\n[env_params]\nmax_episode_steps = 20\n[agent]\nbatch_size = 8\n\
          [agent.encoder]\nkind = \"gru\"\nhidden = 8\nlayers = 1\n"
     );
-    std::fs::write(&path, text).expect("config");
-    path
+    config_file(dir, "tiny.toml", &text)
 }
 
 fn epoch_rows(dir: &Path) -> Vec<String> {
@@ -112,13 +117,11 @@ fn a_run_on_one_thread_equals_the_run_on_several() {
     // Constrained attention: the update's four tasks (targets, critics, cost critics, actor)
     // run on threads of their own, or in turn on one.
     let dir = scratch("threads");
-    std::fs::create_dir_all(&dir).expect("dir");
-    let config = dir.join("attention.toml");
     let text = "env = \"POPendulumCost-v0\"\nsteps = 120\nepoch_length = 60\npretrain_steps = 30\n\
                 eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 20\n\
                 [agent]\nbatch_size = 8\ncost_limit = 1.0\n[agent.encoder]\nkind = \"attention\"\n\
                 hidden = 8\nlayers = 1\nheads = 2\n";
-    std::fs::write(&config, text).expect("config");
+    let config = config_file(&dir, "attention.toml", text);
     let runs: Vec<Vec<String>> = ["1", "3"]
         .iter()
         .map(|threads| {
@@ -143,9 +146,7 @@ fn a_run_on_one_thread_equals_the_run_on_several() {
 #[test]
 fn bad_settings_are_clear_errors() {
     let dir = scratch("bad");
-    std::fs::create_dir_all(&dir).expect("dir");
-    let typo = dir.join("typo.toml");
-    std::fs::write(&typo, "env = \"POPendulum-v0\"\nstepz = 10\n").expect("write");
+    let typo = config_file(&dir, "typo.toml", "env = \"POPendulum-v0\"\nstepz = 10\n");
     let out = polab(&[
         "train",
         "--config",
@@ -210,12 +211,10 @@ fn sac_trains_end_to_end_on_the_partially_observable_half_cheetah_through_the_br
     // Needs POLAB_PYTHON with Gymnasium and MuJoCo (scripts/test sets it up); without it the
     // bridge's error fails this test, it does not skip.
     let dir = scratch("cheetah");
-    std::fs::create_dir_all(&dir).expect("dir");
-    let config = dir.join("cheetah.toml");
     let text = "env = \"POHalfCheetah-v0\"\nsteps = 100\nepoch_length = 50\npretrain_steps = 40\n\
                 eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 25\n\
                 [agent]\nbatch_size = 8\ncost_limit = 5.0\n[agent.encoder]\nkind = \"mlp\"\nhidden = 16\n";
-    std::fs::write(&config, text).expect("config");
+    let config = config_file(&dir, "cheetah.toml", text);
     let out = dir.join("run");
     let run = polab(&[
         "train",

@@ -201,7 +201,14 @@ impl WithSimd for AttentionRowsBackward<'_> {
 /// A softmax in place, through [`exp`].
 #[inline(always)]
 fn softmax(row: &mut [f32]) {
-    let max = fold_lanes(row, row, f32::NEG_INFINITY, |m, x, _| m.max(x), f32::max);
+    // A plain comparison rather than `f32::max`, whose NaN handling kept the lanes scalar.
+    let max = fold_lanes(
+        row,
+        row,
+        f32::NEG_INFINITY,
+        |m, x, _| if x > m { x } else { m },
+        f32::max,
+    );
     for x in row.iter_mut() {
         *x = exp(*x - max);
     }

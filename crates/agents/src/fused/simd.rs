@@ -28,7 +28,15 @@ pub fn exp(x: f32) -> f32 {
         * r
         + 0.5;
     let er = p * r * r + r + 1.0;
-    er * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    // 2^k built in the exponent bits. `k as i32` saturates lane by lane and kept the loop
+    // scalar; adding 1.5 * 2^23 instead leaves the integer k (here within -126..=127) in the
+    // low bits of the sum's mantissa, and integer arithmetic on those bits vectorises.
+    const SHIFT: f32 = 12_582_912.0;
+    let biased = (k + SHIFT)
+        .to_bits()
+        .wrapping_sub(SHIFT.to_bits())
+        .wrapping_add(127);
+    er * f32::from_bits(biased << 23)
 }
 
 /// The logistic function through [`exp`].
