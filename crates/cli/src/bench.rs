@@ -198,7 +198,8 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
     if !args.json {
         println!(
             "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates and {} loop \
-             steps per cell; fused GRU and attention on {} threads, the rest on one",
+             steps per cell; {} threads (POLAB_THREADS) for the update's losses and the fused \
+             layers",
             spec.id,
             args.hidden,
             args.batch,
