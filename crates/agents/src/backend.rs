@@ -29,3 +29,14 @@ impl Backend {
         }
     }
 }
+
+/// Threads one learner may use, for the update's tasks and the fused layers' pieces:
+/// `POLAB_THREADS` when set (a worker running one job per core wants 1), else one per core.
+/// Results do not depend on it.
+pub fn threads() -> usize {
+    std::env::var("POLAB_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}

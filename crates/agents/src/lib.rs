@@ -14,7 +14,7 @@ pub mod sac;
 mod target;
 pub mod train;
 
-pub use backend::Backend;
+pub use backend::{Backend, threads};
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
 pub use events::{Event, FileSink, Sink, VecSink};
 pub use replay::{Batch, ReplayBuffer};

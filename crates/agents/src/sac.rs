@@ -432,7 +432,7 @@ impl Sac {
         // of another: the next actions for the cost targets, the critics' window features for
         // the actor's loss. With one thread allowed the same tasks run in turn, each channel's
         // sender first. Nothing is stepped until every loss is known to be finite.
-        let parallel = crate::fused::threads() > 1;
+        let parallel = crate::threads() > 1;
         let targets_apart = parallel && self.config.encoder.kind != EncoderKind::Mlp;
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();

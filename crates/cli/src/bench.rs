@@ -205,7 +205,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
             args.batch,
             args.updates,
             args.steps,
-            polab_agents::fused::threads()
+            polab_agents::threads()
         );
         println!(
             "{:<10} {:>4} {:>13} {:>10} {:>10} {:>12} {:>12}",
@@ -256,7 +256,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                     let line = serde_json::json!({
                         "impl": "polab",
                         "env": spec.id,
-                        "threads": polab_agents::fused::threads(),
+                        "threads": polab_agents::threads(),
                         "encoder": name,
                         "L": len,
                         "constrained": constrained,

@@ -6,8 +6,8 @@
 //! grows with L^2; its attention is five passes over tracked `[B, C, L, L]` tensors and a
 //! thousand tiny batched matmuls. The encoders need only the last state and one small head
 //! dimension, so here each layer is one operation with its own backward (a Burn backend
-//! extension): see [`recurrent`] and [`attention`]. Large operations split the batch into
-//! pieces of rows run on every core, and the elementwise arithmetic vectorises ([`simd`]).
+//! extension): see `recurrent.rs` and `attention.rs`. Large operations split the batch into
+//! pieces of rows run on every core, and the elementwise arithmetic vectorises (`simd.rs`).
 //!
 //! The layers keep Burn's parameters (and so its initialisation and checkpoints); only the
 //! arithmetic is new. They run on the flex backend, plain or under autodiff; other backends
@@ -320,22 +320,13 @@ fn tracked_recurrent<R: Cell, C: CheckpointStrategy>(
 /// the number of cores.
 const PIECE_ROWS: usize = 64;
 
-/// Threads the fused layers spread their pieces over: `POLAB_THREADS` when set (a worker
-/// running several jobs at once may want 1), else one per core.
-pub fn threads() -> usize {
-    std::env::var("POLAB_THREADS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .filter(|&n: &usize| n > 0)
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-}
-
 /// Work (in multiply-adds, roughly) below which a fused operation stays on the calling
 /// thread: starting a thread costs tens of microseconds, as much as a small layer's step.
 const PARALLEL_WORK: usize = 1 << 21;
 
-/// `work(start, rows)` for each piece of `batch` rows, in order: spread over [`threads`] (the
-/// calling one included) when the whole is at least [`PARALLEL_WORK`] multiply-adds.
+/// `work(start, rows)` for each piece of `batch` rows, in order: spread over
+/// [`crate::threads`] (the calling one included) when the whole is at least [`PARALLEL_WORK`]
+/// multiply-adds.
 fn in_pieces<T: Send>(
     batch: usize,
     size: usize,
@@ -346,7 +337,7 @@ fn in_pieces<T: Send>(
         .map(|start| (start, PIECE_ROWS.min(batch - start)))
         .collect();
     let threads = if size >= PARALLEL_WORK {
-        threads().min(pieces.len())
+        crate::threads().min(pieces.len())
     } else {
         1
     };
