@@ -1,6 +1,6 @@
 //! Elementwise arithmetic that vectorises: an `exp` without libm calls, and loops shaped so
 //! that the compiler keeps lanes in vector registers. Callers run these inside a
-//! [`pulp::WithSimd`] kernel, which pulp compiles for the widest instruction set the CPU has.
+//! [`pulp::WithSimd`] kernel, run through [`vectorized`] for the instruction set they suit.
 
 /// Runs `kernel` compiled for AVX2 and FMA where the CPU has them, else for the widest
 /// instruction set it has. The kernels' loops are shaped for eight lanes: under AVX-512 their
