@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::sync::mpsc;
 
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -225,6 +225,8 @@ pub struct Sac {
     safety: Option<Safety>,
     alpha: Alpha,
     updates: u64,
+    /// The threads an update's tasks run on, `None` on one thread (see [`Task`]).
+    workers: Option<rayon::ThreadPool>,
 }
 
 impl std::fmt::Debug for Sac {
@@ -262,11 +264,7 @@ impl Sac {
         config.validate()?;
         let base = device.clone();
         let ad = base.clone().autodiff();
-        let optim = || {
-            AdamConfig::new()
-                .with_epsilon(config.adam_epsilon as f32)
-                .init()
-        };
+        let optim = || crate::fused::Adam::optimizer(config.adam_epsilon as f32);
         let twin = || {
             materialized(TwinQ::new(
                 &config.encoder,
@@ -284,6 +282,15 @@ impl Sac {
             &ad,
         ));
         let critic = twin();
+        let workers = (crate::threads() > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(TASK_THREADS)
+                    .thread_name(|i| format!("polab-update-{i}"))
+                    .build()
+                    .map_err(|e| format!("cannot start the update's threads: {e}"))
+            })
+            .transpose()?;
         let safety = config.cost_limit.map(|d| {
             let critic = twin();
             Safety {
@@ -307,6 +314,7 @@ impl Sac {
                 -(dims.action as f64),
             ),
             updates: 0,
+            workers,
             config,
             dims,
             device: base,
@@ -432,12 +440,12 @@ impl Sac {
         // of another: the next actions for the cost targets, the critics' window features for
         // the actor's loss. With one thread allowed the same tasks run in turn, each channel's
         // sender first. Nothing is stepped until every loss is known to be finite.
-        let parallel = crate::threads() > 1;
-        let targets_apart = parallel && self.config.encoder.kind != EncoderKind::Mlp;
+        let workers = self.workers.as_ref();
+        let targets_apart = workers.is_some() && self.config.encoder.kind != EncoderKind::Mlp;
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();
         let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
-        let (critic_step, cost_step, actor_step) = std::thread::scope(|s| {
+        let (critic_step, cost_step, actor_step) = in_scope(workers, |s| {
             let (next_tx, next_rx) = mpsc::channel();
             let (features_tx, features_rx) = mpsc::channel();
             let (cost_features_tx, cost_features_rx) = mpsc::channel();
@@ -456,12 +464,12 @@ impl Sac {
                 rewards + not_done.clone() * soft_next * gamma
             };
             let targets: Box<dyn FnOnce() -> Tensor<2> + Send> = if targets_apart {
-                let task = Task::start(s, true, targets);
+                let task = Task::start(s, targets);
                 Box::new(move || task.join())
             } else {
                 Box::new(targets)
             };
-            let critic_step = Task::start(s, parallel, move || {
+            let critic_step = Task::start(s, move || {
                 td_step(
                     critic,
                     window,
@@ -475,7 +483,7 @@ impl Sac {
             // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
             // about cost as the thesis's negated "safety bonus" with clipped double Q is.
             let cost_step = safety.map(|safety| {
-                Task::start(s, parallel, move || {
+                Task::start(s, move || {
                     td_step(
                         &safety.critic,
                         window,
@@ -519,13 +527,13 @@ impl Sac {
         let (actor, actor_optim) = (&mut self.actor, &mut self.actor_optim);
         let (critic, critic_optim, target) =
             (&mut self.critic, &mut self.critic_optim, &mut self.target);
-        std::thread::scope(|s| {
-            let critic = Task::start(s, parallel, || {
+        in_scope(workers, |s| {
+            let critic = Task::start(s, || {
                 *critic = critic_optim.step(lr, critic.clone(), critic_grads);
                 *target = polyak(target.clone(), critic, tau);
             });
             let cost = self.safety.as_mut().zip(cost_grads).map(|(safety, grads)| {
-                Task::start(s, parallel, move || {
+                Task::start(s, move || {
                     safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
                     safety.target = polyak(safety.target.clone(), &safety.critic, tau);
                 })
@@ -564,31 +572,56 @@ impl Sac {
     }
 }
 
-/// A part of an update on a scoped thread of its own, or done at once on this one when the
-/// process keeps to one thread (`POLAB_THREADS=1`, as a worker running one job per core does).
-enum Task<'scope, T> {
-    Running(std::thread::ScopedJoinHandle<'scope, T>),
+/// Threads for an update's tasks: the most that run at once (the critics', the cost critics'
+/// and the targets', beside the caller's own, the actor's).
+const TASK_THREADS: usize = 3;
+
+/// `work` in a scope of the learner's threads, or on this one alone when it has none.
+fn in_scope<'scope, R>(
+    workers: Option<&rayon::ThreadPool>,
+    work: impl FnOnce(Option<&rayon::Scope<'scope>>) -> R,
+) -> R {
+    match workers {
+        Some(pool) => pool.in_place_scope(|s| work(Some(s))),
+        None => work(None),
+    }
+}
+
+/// A part of an update, on one of the learner's threads, or done at once on this one when the
+/// learner keeps to one thread (`POLAB_THREADS=1`, as a worker running one job per core does).
+/// The threads live as long as the learner: a thread started per task paid for its first
+/// matmuls' buffers and pages in every update.
+///
+/// There are as many threads as tasks that run at once, so every task starts when it is
+/// spawned, and one waiting on another's channel never holds up a task that has no thread.
+enum Task<T> {
+    Running(mpsc::Receiver<T>),
     Done(T),
 }
 
-impl<'scope, T: Send + 'scope> Task<'scope, T> {
-    fn start<'env>(
-        scope: &'scope std::thread::Scope<'scope, 'env>,
-        parallel: bool,
+impl<T: Send> Task<T> {
+    fn start<'scope>(
+        scope: Option<&rayon::Scope<'scope>>,
         work: impl FnOnce() -> T + Send + 'scope,
-    ) -> Self {
-        if parallel {
-            Self::Running(scope.spawn(work))
-        } else {
-            Self::Done(work())
+    ) -> Self
+    where
+        T: 'scope,
+    {
+        match scope {
+            Some(scope) => {
+                let (done, result) = mpsc::sync_channel(1);
+                // The receiver outlives the scope's tasks; a failed send cannot happen.
+                scope.spawn(move |_| drop(done.send(work())));
+                Self::Running(result)
+            }
+            None => Self::Done(work()),
         }
     }
 
+    /// The task's result; a task that panicked is re-raised by the scope, after this.
     fn join(self) -> T {
         match self {
-            Self::Running(handle) => handle
-                .join()
-                .unwrap_or_else(|e| std::panic::resume_unwind(e)),
+            Self::Running(result) => result.recv().expect("an update task panicked"),
             Self::Done(value) => value,
         }
     }

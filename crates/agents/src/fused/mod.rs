@@ -1,4 +1,5 @@
-//! Fused layers for the flex CPU backend: the GRU, the LSTM and wide attention.
+//! Fused layers for the flex CPU backend: the GRU, the LSTM and wide attention; and Adam's step
+//! in one pass (`adam.rs`).
 //!
 //! Burn's recurrent layers run one gate controller per gate (two matmuls each per step),
 //! compute their transcendentals with scalar libm calls, and write every step into an output
@@ -13,9 +14,12 @@
 //! arithmetic is new. They run on the flex backend, plain or under autodiff; other backends
 //! (wgpu) run Burn's layers, and the tests hold the two to 1e-5, outputs and gradients.
 
+mod adam;
 mod attention;
 mod recurrent;
 mod simd;
+
+pub use adam::Adam;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -179,7 +183,7 @@ pub fn unfused_wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
 }
 
 /// Whether `tensor` lives on the flex backend (with or without autodiff).
-fn runs_fused(tensor: &Tensor<3>) -> bool {
+fn runs_fused<const D: usize>(tensor: &Tensor<D>) -> bool {
     matches!(
         tensor.device().inner().as_dispatch(),
         DispatchDevice::Flex(_)
