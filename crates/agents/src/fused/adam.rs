@@ -72,7 +72,15 @@ impl Optimizer for Adam {
         } else {
             step_in_tensor_ops
         };
-        let (tensor, m, v) = step(tensor, grad, m, v, c);
+        let (tensor, m, v) = step(
+            Parameter {
+                value: tensor,
+                grad,
+                m,
+                v,
+            },
+            c,
+        );
         let momentum = AdaptiveMomentumState::new(time, m, v);
         (tensor, Some(AdamState::new(momentum)))
     }
@@ -83,16 +91,20 @@ impl Optimizer for Adam {
     }
 }
 
-type Step<const D: usize> = (Tensor<D>, Tensor<D>, Tensor<D>);
-
-/// Burn's Adam step as tensor operations.
-fn step_in_tensor_ops<const D: usize>(
-    param: Tensor<D>,
+/// A parameter, its gradient and its moments: what one step reads.
+struct Parameter<const D: usize> {
+    value: Tensor<D>,
     grad: Tensor<D>,
     m: Tensor<D>,
     v: Tensor<D>,
-    c: Coefficients,
-) -> Step<D> {
+}
+
+/// The parameter and its moments after the step.
+type Step<const D: usize> = (Tensor<D>, Tensor<D>, Tensor<D>);
+
+/// Burn's Adam step as tensor operations.
+fn step_in_tensor_ops<const D: usize>(p: Parameter<D>, c: Coefficients) -> Step<D> {
+    let Parameter { value, grad, m, v } = p;
     let m = m
         .mul_scalar(BETA_1)
         .add(grad.clone().mul_scalar(1.0 - BETA_1));
@@ -103,21 +115,16 @@ fn step_in_tensor_ops<const D: usize>(
         .clone()
         .mul_scalar(c.first)
         .div(v.clone().sqrt().add_scalar(c.epsilon));
-    (param - update.mul_scalar(c.lr), m, v)
+    (value - update.mul_scalar(c.lr), m, v)
 }
 
 /// The same step in one loop over the values (moved out of the tensors when no one else holds
 /// them, else copied).
-fn step_in_one_pass<const D: usize>(
-    param: Tensor<D>,
-    grad: Tensor<D>,
-    m: Tensor<D>,
-    v: Tensor<D>,
-    c: Coefficients,
-) -> Step<D> {
-    let device = param.device();
+fn step_in_one_pass<const D: usize>(p: Parameter<D>, c: Coefficients) -> Step<D> {
+    let Parameter { value, grad, m, v } = p;
+    let device = value.device();
     let grad = grad.into_data();
-    let [mut p_data, mut m_data, mut v_data] = [param, m, v].map(Tensor::into_data);
+    let [mut p_data, mut m_data, mut v_data] = [value, m, v].map(Tensor::into_data);
     let g = grad.as_slice::<f32>().expect("gradients are f32");
     {
         let p = p_data.as_mut_slice::<f32>().expect("parameters are f32");
@@ -187,8 +194,14 @@ mod tests {
         let (param, grad, m) = (draw(), draw(), draw());
         let v = draw().abs();
         let c = Coefficients::new(3e-3, 1e-8, 5);
-        let one = step_in_one_pass(param.clone(), grad.clone(), m.clone(), v.clone(), c);
-        let ops = step_in_tensor_ops(param, grad, m, v, c);
+        let parameter = || Parameter {
+            value: param.clone(),
+            grad: grad.clone(),
+            m: m.clone(),
+            v: v.clone(),
+        };
+        let one = step_in_one_pass(parameter(), c);
+        let ops = step_in_tensor_ops(parameter(), c);
         for (a, b) in [(one.0, ops.0), (one.1, ops.1), (one.2, ops.2)] {
             let (a, b) = (a.into_data(), b.into_data());
             a.assert_approx_eq::<f32>(&b, burn::tensor::Tolerance::absolute(1e-7));
