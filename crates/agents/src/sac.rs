@@ -610,7 +610,7 @@ impl<T: Send> Task<T> {
         match scope {
             Some(scope) => {
                 let (done, result) = mpsc::sync_channel(1);
-                // The receiver outlives the scope's tasks; a failed send cannot happen.
+                // The send fails only when the caller has panicked and gone; nothing waits then.
                 scope.spawn(move |_| drop(done.send(work())));
                 Self::Running(result)
             }
