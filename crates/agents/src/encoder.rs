@@ -9,7 +9,6 @@
 use burn::module::Param;
 use burn::nn::{Gru, GruConfig, Identity, Initializer, Linear, LinearConfig, Lstm, LstmConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 use serde::{Deserialize, Serialize};
 
 /// Which sequence layer reads the window.
@@ -259,8 +258,8 @@ impl Dense {
         let x = self
             .hidden
             .iter()
-            .fold(x, |x, layer| relu(layer.forward(x)));
-        self.out.forward(x)
+            .fold(x, |x, layer| crate::fused::dense(layer, x, true));
+        crate::fused::dense(&self.out, x, false)
     }
 }
 

@@ -1,5 +1,5 @@
-//! Fused layers for the flex CPU backend: the GRU, the LSTM and wide attention; and Adam's step
-//! in one pass (`adam.rs`).
+//! Fused layers for the flex CPU backend: the GRU, the LSTM, wide attention and the dense layers
+//! (`dense.rs`); and Adam's step in one pass (`adam.rs`).
 //!
 //! Burn's recurrent layers run one gate controller per gate (two matmuls each per step),
 //! compute their transcendentals with scalar libm calls, and write every step into an output
@@ -16,6 +16,7 @@
 
 mod adam;
 mod attention;
+mod dense;
 mod recurrent;
 mod simd;
 
@@ -32,6 +33,7 @@ use burn::nn::{GateController, Gru, Linear, Lstm};
 use burn::prelude::*;
 
 use attention::{AttentionTape, attention_backward, attention_forward};
+use dense::{DenseTape, dense_backward, dense_forward};
 use recurrent::{Cell, GruCell, LstmCell, Tape};
 
 /// Operations the flex backend runs fused; see the module's documentation.
@@ -71,6 +73,45 @@ pub trait FusedOps: Backend {
     /// `qkv` `[B, L, 3 C H]` (the queries of every head, then the keys, then the values) ->
     /// `[B, L, C H]`
     fn wide_attention(qkv: FloatTensor<Self>, heads: usize) -> FloatTensor<Self>;
+
+    /// A dense layer, `x w + b`, rectified (`max(0, .)`) when `relu`.
+    ///
+    /// # Shapes
+    /// `x` `[B, K]`, `w` `[K, N]`, `b` `[N]` -> `[B, N]`
+    fn dense(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self>;
+}
+
+/// `layer` on `x`, rectified when `relu`: one fused operation on the flex backend, Burn's
+/// `Linear` and `relu` elsewhere.
+///
+/// # Shapes
+/// `[B, K] -> [B, N]`
+pub fn dense(layer: &Linear, x: Tensor<2>, relu: bool) -> Tensor<2> {
+    if !runs_fused(&x) {
+        return unfused_dense(layer, x, relu);
+    }
+    Tensor::from_dispatch(<Dispatch as FusedOps>::dense(
+        x.into_dispatch(),
+        layer.weight.val().into_dispatch(),
+        bias(layer).into_dispatch(),
+        relu,
+    ))
+}
+
+/// [`dense`] in Burn's layers: the reference for the fused one, and the path of other
+/// backends.
+pub fn unfused_dense(layer: &Linear, x: Tensor<2>, relu: bool) -> Tensor<2> {
+    let out = layer.forward(x);
+    if relu {
+        burn::tensor::activation::relu(out)
+    } else {
+        out
+    }
 }
 
 /// The output of `gru` at the last step of `window`: fused on the flex backend, Burn's layer
@@ -222,6 +263,10 @@ impl FusedOps for Flex {
     fn wide_attention(qkv: FlexTensor, heads: usize) -> FlexTensor {
         attention_forward(&qkv, heads, false).0
     }
+
+    fn dense(x: FlexTensor, w: FlexTensor, b: FlexTensor, relu: bool) -> FlexTensor {
+        dense_forward(&x, &w, &b, relu)
+    }
 }
 
 impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
@@ -277,6 +322,41 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
                 prep.finish(tapes, out)
             }
             OpsKind::UnTracked(prep) => prep.finish(attention_forward(&qkv, heads, false).0),
+        }
+    }
+
+    fn dense(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        relu: bool,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct DenseBackward;
+
+        impl Backward<Flex, 3> for DenseBackward {
+            type State = DenseTape;
+
+            fn backward(self, ops: Ops<DenseTape, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+                let grad = grads.consume::<Flex>(&ops.node);
+                let wants = ops.parents.each_ref().map(Option::is_some);
+                let computed = dense_backward(&ops.state, &grad, wants);
+                for (parent, grad) in ops.parents.into_iter().zip(computed) {
+                    if let (Some(node), Some(grad)) = (parent, grad) {
+                        grads.register::<Flex>(node.id, grad);
+                    }
+                }
+            }
+        }
+
+        let nodes = [&x, &w, &b].map(|t| t.node());
+        let [x, w, b] = [x, w, b].map(|t| t.into_primitive());
+        match DenseBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = dense_forward(&x, &w, &b, relu);
+                prep.finish(DenseTape::new(x, w, &out, relu), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(dense_forward(&x, &w, &b, relu)),
         }
     }
 }
@@ -521,6 +601,63 @@ mod tests {
             assert_close(&format!("{case} output"), &runs[0].0, &runs[1].0);
             assert_close(&format!("{case} gradient"), &runs[0].1, &runs[1].1);
         }
+    }
+
+    #[test]
+    fn the_fused_dense_layer_matches_burns_output_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(19);
+        let normal = Distribution::Normal(0.0, 1.0);
+        for (batch, input, output) in [(5, 3, 4), (256, 49, 256), (7, 256, 1)] {
+            for relu in [true, false] {
+                let layer = burn::nn::LinearConfig::new(input, output).init(&device);
+                let x = Tensor::<2>::random([batch, input], normal, &device).require_grad();
+                let readout = Tensor::<2>::random([batch, output], normal, &device) / batch as f64;
+                let runs: Vec<_> = [dense, unfused_dense]
+                    .into_iter()
+                    .map(|layer_on| {
+                        let out = layer_on(&layer, x.clone(), relu);
+                        let grads = (out.clone() * readout.clone()).sum().backward();
+                        let mut params = Grads(&grads, Vec::new());
+                        layer.visit(&mut params);
+                        let dx = x.grad(&grads).expect("x is tracked");
+                        (values_of(out), params.1, values_of(dx))
+                    })
+                    .collect();
+                let case = format!("B={batch} {input}->{output} relu={relu}");
+                let (fused, plain) = (&runs[0], &runs[1]);
+                assert!(
+                    !relu || plain.0.contains(&0.0),
+                    "{case}: some outputs are rectified"
+                );
+                assert_close(&format!("{case} output"), &fused.0, &plain.0);
+                for (i, (f, p)) in fused.1.iter().zip(&plain.1).enumerate() {
+                    assert_close(&format!("{case} parameter {i}"), f, p);
+                }
+                assert_close(&format!("{case} input"), &fused.2, &plain.2);
+                let (layer, x) = (layer.valid(), x.clone().inner());
+                assert_close(
+                    &format!("{case} output without autodiff"),
+                    &values_of(dense(&layer, x.clone(), relu)),
+                    &values_of(unfused_dense(&layer, x, relu)),
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_frozen_dense_layer_passes_the_gradient_to_its_input_alone() {
+        // As the actor's loss uses the critics: weights not tracked, the action tracked.
+        let device = Device::flex().autodiff();
+        device.seed(23);
+        let layer = burn::nn::LinearConfig::new(6, 5).init(&device).no_grad();
+        let x = Tensor::<2>::random([4, 6], Distribution::Normal(0.0, 1.0), &device).require_grad();
+        let [fused, plain] = [dense, unfused_dense].map(|layer_on| {
+            let grads = layer_on(&layer, x.clone(), true).sum().backward();
+            assert!(layer.weight.val().grad(&grads).is_none(), "frozen weights");
+            values_of(x.grad(&grads).expect("x is tracked"))
+        });
+        assert_close("input", &fused, &plain);
     }
 
     #[test]
