@@ -282,10 +282,11 @@ impl Sac {
             &ad,
         ));
         let critic = twin();
-        let workers = (crate::threads() > 1)
+        let lanes = task_threads(config.encoder.kind, crate::threads());
+        let workers = (lanes > 0)
             .then(|| {
                 rayon::ThreadPoolBuilder::new()
-                    .num_threads(TASK_THREADS)
+                    .num_threads(lanes)
                     .thread_name(|i| format!("polab-update-{i}"))
                     .build()
                     .map_err(|e| format!("cannot start the update's threads: {e}"))
@@ -436,12 +437,16 @@ impl Sac {
         // features), so each is built and differentiated on a thread of its own, and under a
         // sequence layer the targets on a fourth: the critics' loss needs them last. (The
         // MLP's targets are too small for that: a third thread on two cores made its update
-        // 20% slower, time slices being as long as the update.) Channels carry what one needs
-        // of another: the next actions for the cost targets, the critics' window features for
-        // the actor's loss. With one thread allowed the same tasks run in turn, each channel's
-        // sender first. Nothing is stepped until every loss is known to be finite.
+        // 20% slower, time slices being as long as the update.) With a single thread beside
+        // the caller's, both critics' losses run on it in turn (see [`task_threads`]).
+        // Channels carry what one needs of another: the next actions for the cost targets,
+        // the critics' window features for the actor's loss. With one thread allowed the same
+        // tasks run in turn, each channel's sender first. Nothing is stepped until every loss
+        // is known to be finite.
         let workers = self.workers.as_ref();
-        let targets_apart = workers.is_some() && self.config.encoder.kind != EncoderKind::Mlp;
+        let lanes = workers.map_or(0, rayon::ThreadPool::current_num_threads);
+        let targets_apart = lanes > 0 && self.config.encoder.kind != EncoderKind::Mlp;
+        let twins_together = lanes == 1;
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();
         let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
@@ -469,26 +474,16 @@ impl Sac {
             } else {
                 Box::new(targets)
             };
-            let critic_step = Task::start(s, move || {
-                td_step(
-                    critic,
-                    window,
-                    action,
-                    &features_tx,
-                    "critic",
-                    updates,
-                    targets,
-                )
-            });
+            let critic_td =
+                move |features| td_step(critic, features, action, "critic", updates, targets);
             // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
             // about cost as the thesis's negated "safety bonus" with clipped double Q is.
-            let cost_step = safety.map(|safety| {
-                Task::start(s, move || {
+            let cost_td = safety.map(|safety| {
+                move |features| {
                     td_step(
                         &safety.critic,
-                        window,
+                        features,
                         action,
-                        &cost_features_tx,
                         "cost critic",
                         updates,
                         || {
@@ -499,8 +494,26 @@ impl Sac {
                             costs + not_done.clone() * c1.max_pair(c2) * gamma
                         },
                     )
-                })
+                }
             });
+            let critic_features = move || shared_features(critic, window, &features_tx);
+            let cost_features = safety
+                .map(|safety| move || shared_features(&safety.critic, window, &cost_features_tx));
+            let twins: Box<dyn FnOnce() -> (TdStep, Option<TdStep>) + Send> = if twins_together {
+                let both = Task::start(s, move || {
+                    let features = critic_features();
+                    let cost_features = cost_features.map(|f| f());
+                    let critic_step = critic_td(features);
+                    (critic_step, cost_td.zip(cost_features).map(|(td, f)| td(f)))
+                });
+                Box::new(move || both.join())
+            } else {
+                let critic_step = Task::start(s, move || critic_td(critic_features()));
+                let cost_step = cost_td
+                    .zip(cost_features)
+                    .map(|(td, features)| Task::start(s, move || td(features())));
+                Box::new(move || (critic_step.join(), cost_step.map(Task::join)))
+            };
             let actor_step = actor_step(
                 actor,
                 critic,
@@ -512,7 +525,8 @@ impl Sac {
                 &cost_features_rx,
                 updates,
             );
-            (critic_step.join(), cost_step.map(Task::join), actor_step)
+            let (critic_step, cost_step) = twins();
+            (critic_step, cost_step, actor_step)
         });
         let (q_loss, critic_grads) = critic_step?;
         let (cost_q_loss, cost_grads) = cost_step.transpose()?.unzip();
@@ -572,9 +586,25 @@ impl Sac {
     }
 }
 
-/// Threads for an update's tasks: the most that run at once (the critics', the cost critics'
-/// and the targets', beside the caller's own, the actor's).
+/// The most tasks of an update that run at once beside the caller's, the actor's: the critics',
+/// the cost critics' and the targets'.
 const TASK_THREADS: usize = 3;
+
+/// Threads for the update's tasks of a learner allowed `threads`, beside the caller's own.
+///
+/// A sequence layer's update keeps a thread per task ([`TASK_THREADS`]) on any number of
+/// cores: its fused layers split their work into pieces for every core anyway. The MLP's tasks
+/// are all its parallelism, and a runnable thread more than the cores is a task waiting on the
+/// run queue, an idle one a spinning rayon worker: on two cores its update ran 125-131 updates
+/// per second with three threads for the tasks and 142-144 with one running both critics'
+/// losses in turn (README, "Learner speed").
+fn task_threads(kind: EncoderKind, threads: usize) -> usize {
+    match (threads, kind) {
+        (0 | 1, _) => 0,
+        (_, EncoderKind::Mlp) => (threads - 1).min(TASK_THREADS),
+        _ => TASK_THREADS,
+    }
+}
 
 /// `work` in a scope of the learner's threads, or on this one alone when it has none.
 fn in_scope<'scope, R>(
@@ -640,23 +670,33 @@ fn finite(which: &'static str, value: f64, update: u64) -> Result<f64, UpdateErr
     }
 }
 
-/// A twin critic's loss, the mean squared TD error of both networks against the targets
-/// `y()`, and its gradients. The critics' features of the window go to the actor's task
-/// first, detached, and the estimates are made before the targets are asked for, so that
-/// neither the actor's loss nor this one waits for the targets longer than it must.
-fn td_step(
+/// A twin critic's loss and its gradients.
+type TdStep = Result<(f64, GradientsParams), UpdateError>;
+
+/// `critic`'s features of `window`, tracked, after sending a detached copy to the actor's task.
+fn shared_features(
     critic: &TwinQ,
     window: &Tensor<3>,
+    to_actor: &mpsc::Sender<[Tensor<2>; 2]>,
+) -> [Tensor<2>; 2] {
+    let features = critic.features(window.clone().autodiff());
+    to_actor
+        .send(features.clone().map(Tensor::detach))
+        .expect("the actor's thread waits for the critics' features");
+    features
+}
+
+/// A twin critic's loss, the mean squared TD error of both networks against the targets
+/// `y()`, and its gradients, from its features of the window. The estimates are made before
+/// the targets are asked for, so that this loss waits for them no longer than it must.
+fn td_step(
+    critic: &TwinQ,
+    features: [Tensor<2>; 2],
     action: &Tensor<2>,
-    features_to_actor: &mpsc::Sender<[Tensor<2>; 2]>,
     which: &'static str,
     update: u64,
     y: impl FnOnce() -> Tensor<2>,
-) -> Result<(f64, GradientsParams), UpdateError> {
-    let features = critic.features(window.clone().autodiff());
-    features_to_actor
-        .send(features.clone().map(Tensor::detach))
-        .expect("the actor's thread waits for the critics' features");
+) -> TdStep {
     let (q1, q2) = critic.heads(features, action.clone().autodiff());
     let y = y().autodiff();
     let loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();

@@ -115,31 +115,43 @@ fn timeless_rows(dir: &Path) -> Vec<String> {
 #[test]
 fn a_run_on_one_thread_equals_the_run_on_several() {
     // Constrained attention: the update's four tasks (targets, critics, cost critics, actor)
-    // run on threads of their own, or in turn on one.
+    // run on threads of their own, or in turn on one. The constrained MLP: on two threads both
+    // critics' losses run in turn beside the actor's, on three each on its own.
     let dir = scratch("threads");
-    let text = "env = \"POPendulumCost-v0\"\nsteps = 120\nepoch_length = 60\npretrain_steps = 30\n\
-                eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 20\n\
-                [agent]\nbatch_size = 8\ncost_limit = 1.0\n[agent.encoder]\nkind = \"attention\"\n\
-                hidden = 8\nlayers = 1\nheads = 2\n";
-    let config = config_file(&dir, "attention.toml", text);
-    let runs: Vec<Vec<String>> = ["1", "3"]
-        .iter()
-        .map(|threads| {
-            let out = dir.join(format!("threads-{threads}"));
-            let run = Command::new(env!("CARGO_BIN_EXE_polab"))
-                .args(["train", "--seed", "5", "--config"])
-                .arg(&config)
-                .arg("--out")
-                .arg(&out)
-                .env("POLAB_THREADS", threads)
-                .output()
-                .expect("polab runs");
-            assert!(run.status.success(), "{}", stderr(&run));
-            timeless_rows(&out)
-        })
-        .collect();
-    assert!(runs[0].len() > 5, "epochs and episodes: {:?}", runs[0]);
-    assert_eq!(runs[0], runs[1]);
+    let run = |encoder: &str, threads: &str| {
+        let text = format!(
+            "env = \"POPendulumCost-v0\"\nsteps = 120\nepoch_length = 60\npretrain_steps = 30\n\
+             eval_episodes = 1\nfinal_eval_episodes = 1\n[env_params]\nmax_episode_steps = 20\n\
+             [agent]\nbatch_size = 8\ncost_limit = 1.0\n[agent.encoder]\nkind = \"{encoder}\"\n\
+             hidden = 8\nlayers = 1\nheads = 2\n"
+        );
+        let config = config_file(&dir, &format!("{encoder}.toml"), &text);
+        let out = dir.join(format!("{encoder}-threads-{threads}"));
+        let run = Command::new(env!("CARGO_BIN_EXE_polab"))
+            .args(["train", "--seed", "5", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out)
+            .env("POLAB_THREADS", threads)
+            .output()
+            .expect("polab runs");
+        assert!(run.status.success(), "{}", stderr(&run));
+        timeless_rows(&out)
+    };
+    for (encoder, threads) in [
+        ("attention", ["1", "3"].as_slice()),
+        ("mlp", &["1", "2", "3"]),
+    ] {
+        let alone = run(encoder, "1");
+        assert!(alone.len() > 5, "{encoder}: epochs and episodes: {alone:?}");
+        for threads in &threads[1..] {
+            assert_eq!(
+                run(encoder, threads),
+                alone,
+                "{encoder} on {threads} threads"
+            );
+        }
+    }
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
