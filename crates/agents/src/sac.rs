@@ -282,7 +282,11 @@ impl Sac {
             &ad,
         ));
         let critic = twin();
-        let lanes = task_threads(config.encoder.kind, crate::threads());
+        let lanes = task_threads(
+            config.encoder.kind,
+            config.cost_limit.is_some(),
+            crate::threads(),
+        );
         let workers = (lanes > 0)
             .then(|| {
                 rayon::ThreadPoolBuilder::new()
@@ -586,23 +590,25 @@ impl Sac {
     }
 }
 
-/// The most tasks of an update that run at once beside the caller's, the actor's: the critics',
-/// the cost critics' and the targets'.
-const TASK_THREADS: usize = 3;
-
-/// Threads for the update's tasks of a learner allowed `threads`, beside the caller's own.
+/// Threads for the update's tasks beside the caller's own (the actor's), for a learner allowed
+/// `threads`: one per task that runs at once (the critics', the cost critics' when
+/// `constrained`, the targets' under a sequence layer), so that every task starts when it is
+/// spawned and no idle worker spins beside them.
 ///
-/// A sequence layer's update keeps a thread per task ([`TASK_THREADS`]) on any number of
-/// cores: its fused layers split their work into pieces for every core anyway. The MLP's tasks
-/// are all its parallelism, and a runnable thread more than the cores is a task waiting on the
-/// run queue, an idle one a spinning rayon worker: on two cores its update ran 125-131 updates
-/// per second with three threads for the tasks and 142-144 with one running both critics'
-/// losses in turn (README, "Learner speed").
-fn task_threads(kind: EncoderKind, threads: usize) -> usize {
-    match (threads, kind) {
-        (0 | 1, _) => 0,
-        (_, EncoderKind::Mlp) => (threads - 1).min(TASK_THREADS),
-        _ => TASK_THREADS,
+/// A sequence layer's update keeps that many on any number of cores: its fused layers split
+/// their work into pieces for every core anyway. The MLP's tasks are all its parallelism, and
+/// a runnable thread more than the cores is a task waiting on the run queue: it gets at most
+/// one per core beside the caller's. On two cores its constrained update ran 125-131 updates
+/// per second with a thread for each critics' loss and 142-144 with one running both in turn
+/// (README, "Learner speed").
+fn task_threads(kind: EncoderKind, constrained: bool, threads: usize) -> usize {
+    if threads < 2 {
+        return 0;
+    }
+    let tasks = 1 + usize::from(constrained) + usize::from(kind != EncoderKind::Mlp);
+    match kind {
+        EncoderKind::Mlp => tasks.min(threads - 1),
+        _ => tasks,
     }
 }
 
