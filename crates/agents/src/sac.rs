@@ -536,7 +536,9 @@ impl Sac {
         let (cost_q_loss, cost_grads) = cost_step.transpose()?.unzip();
         let actor_step = actor_step?;
 
-        // Every loss is finite: apply the steps, each network's on its own thread as well.
+        // Every loss is finite: apply the steps, each network's on its own thread as well, but
+        // for the cost critics' on the caller's beside one thread that took both critics'
+        // losses.
         let tau = self.config.tau;
         let threshold = self
             .safety
@@ -551,7 +553,7 @@ impl Sac {
                 *target = polyak(target.clone(), critic, tau);
             });
             let cost = self.safety.as_mut().zip(cost_grads).map(|(safety, grads)| {
-                Task::start(s, move || {
+                Task::start(s.filter(|_| !twins_together), move || {
                     safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
                     safety.target = polyak(safety.target.clone(), &safety.critic, tau);
                 })
