@@ -450,7 +450,7 @@ impl Sac {
         let workers = self.workers.as_ref();
         let lanes = workers.map_or(0, rayon::ThreadPool::current_num_threads);
         let targets_apart = lanes > 0 && self.config.encoder.kind != EncoderKind::Mlp;
-        let twins_together = lanes == 1;
+        let twins_together = lanes == 1 && self.safety.is_some();
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();
         let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
@@ -472,12 +472,19 @@ impl Sac {
                 let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
                 rewards + not_done.clone() * soft_next * gamma
             };
-            let targets: Box<dyn FnOnce() -> Tensor<2> + Send> = if targets_apart {
-                let task = Task::start(s, targets);
-                Box::new(move || task.join())
-            } else {
-                Box::new(targets)
-            };
+            // Beside one thread that takes both critics' losses, the caller computes the
+            // targets before the actor's loss, evening the two threads' work.
+            let (y_tx, y_rx) = mpsc::channel();
+            let (targets, targets_here): (Box<dyn FnOnce() -> Tensor<2> + Send>, _) =
+                if targets_apart {
+                    let task = Task::start(s, targets);
+                    (Box::new(move || task.join()), None)
+                } else if twins_together {
+                    let received = move || y_rx.recv().expect("the caller sends the targets");
+                    (Box::new(received), Some(targets))
+                } else {
+                    (Box::new(targets), None)
+                };
             let critic_td =
                 move |features| td_step(critic, features, action, "critic", updates, targets);
             // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
@@ -504,11 +511,13 @@ impl Sac {
             let cost_features = safety
                 .map(|safety| move || shared_features(&safety.critic, window, &cost_features_tx));
             let twins: Box<dyn FnOnce() -> (TdStep, Option<TdStep>) + Send> = if twins_together {
+                // The cost critics first: their targets need only the next actions, the first
+                // of what the caller computes.
                 let both = Task::start(s, move || {
                     let features = critic_features();
                     let cost_features = cost_features.map(|f| f());
-                    let critic_step = critic_td(features);
-                    (critic_step, cost_td.zip(cost_features).map(|(td, f)| td(f)))
+                    let cost_step = cost_td.zip(cost_features).map(|(td, f)| td(f));
+                    (critic_td(features), cost_step)
                 });
                 Box::new(move || both.join())
             } else {
@@ -518,6 +527,10 @@ impl Sac {
                     .map(|(td, features)| Task::start(s, move || td(features())));
                 Box::new(move || (critic_step.join(), cost_step.map(Task::join)))
             };
+            if let Some(targets) = targets_here {
+                // The send fails only when the critics' task panicked; the scope re-raises that.
+                drop(y_tx.send(targets()));
+            }
             let actor_step = actor_step(
                 actor,
                 critic,
