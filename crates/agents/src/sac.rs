@@ -442,7 +442,8 @@ impl Sac {
         // sequence layer the targets on a fourth: the critics' loss needs them last. (The
         // MLP's targets are too small for that: a third thread on two cores made its update
         // 20% slower, time slices being as long as the update.) With a single thread beside
-        // the caller's, both critics' losses run on it in turn (see [`task_threads`]).
+        // the caller's and cost critics, both critics' losses run on it in turn while the
+        // caller computes the targets and then the actor's loss (see [`task_threads`]).
         // Channels carry what one needs of another: the next actions for the cost targets,
         // the critics' window features for the actor's loss. With one thread allowed the same
         // tasks run in turn, each channel's sender first. Nothing is stepped until every loss
@@ -472,8 +473,6 @@ impl Sac {
                 let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
                 rewards + not_done.clone() * soft_next * gamma
             };
-            // Beside one thread that takes both critics' losses, the caller computes the
-            // targets before the actor's loss, evening the two threads' work.
             let (y_tx, y_rx) = mpsc::channel();
             let (targets, targets_here): (Box<dyn FnOnce() -> Tensor<2> + Send>, _) =
                 if targets_apart {
