@@ -501,6 +501,22 @@ mod tests {
         }
     }
 
+    /// `forward(x)`, and for the loss `sum(forward(x) * readout)` every parameter's gradient
+    /// of `layer` in visiting order and the gradient of `x`.
+    fn outputs_and_gradients<M: Module, const D: usize>(
+        layer: &M,
+        x: &Tensor<D>,
+        readout: &Tensor<2>,
+        forward: impl FnOnce(Tensor<D>) -> Tensor<2>,
+    ) -> (Vec<f32>, Vec<Vec<f32>>, Vec<f32>) {
+        let out = forward(x.clone());
+        let grads = (out.clone() * readout.clone()).sum().backward();
+        let mut params = Grads(&grads, Vec::new());
+        layer.visit(&mut params);
+        let dx = x.grad(&grads).expect("the input is tracked");
+        (values_of(out), params.1, values_of(dx))
+    }
+
     #[test]
     fn pieces_come_back_in_order_whether_run_serially_or_in_parallel() {
         let expected: Vec<(usize, usize)> =
@@ -533,14 +549,7 @@ mod tests {
         let readout = Tensor::<2>::random([batch, hidden], normal, &device) / batch as f64;
         let runs: Vec<_> = [fused, plain]
             .into_iter()
-            .map(|last| {
-                let out = last(layer, window.clone());
-                let grads = (out.clone() * readout.clone()).sum().backward();
-                let mut params = Grads(&grads, Vec::new());
-                layer.visit(&mut params);
-                let dx = window.grad(&grads).expect("the window is tracked");
-                (values_of(out), params.1, values_of(dx))
-            })
+            .map(|last| outputs_and_gradients(layer, &window, &readout, |w| last(layer, w)))
             .collect();
         let (fused, plain) = (&runs[0], &runs[1]);
         let case = format!("B={batch} L={len} D={dim} H={hidden}");
@@ -616,12 +625,7 @@ mod tests {
                 let runs: Vec<_> = [dense, unfused_dense]
                     .into_iter()
                     .map(|layer_on| {
-                        let out = layer_on(&layer, x.clone(), relu);
-                        let grads = (out.clone() * readout.clone()).sum().backward();
-                        let mut params = Grads(&grads, Vec::new());
-                        layer.visit(&mut params);
-                        let dx = x.grad(&grads).expect("x is tracked");
-                        (values_of(out), params.1, values_of(dx))
+                        outputs_and_gradients(&layer, &x, &readout, |x| layer_on(&layer, x, relu))
                     })
                     .collect();
                 let case = format!("B={batch} {input}->{output} relu={relu}");
