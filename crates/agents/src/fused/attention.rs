@@ -1,5 +1,6 @@
 //! Wide attention fused: per row and head, the scores, their softmax and the weighted values
-//! in one pass, the weights kept for the backward pass; pieces of rows on every core.
+//! in one pass, the weights kept for the backward pass; pieces of rows on every core. Every
+//! loop runs along the window's queries, in vector lanes.
 
 use pulp::{Simd, WithSimd};
 
@@ -7,7 +8,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp, fold_lanes, vectorized};
+use super::simd::{dot, exp, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -22,7 +23,8 @@ pub(super) fn attention_forward(
     let pieces = in_pieces(batch, batch * heads * len * len * dim, |start, rows| {
         let qkv = qkv.narrow(0, start, rows);
         let mut out = vec![0.0; rows * len * heads * dim];
-        let mut probs = vec![0.0; rows * heads * len * len];
+        // Without a tape, one block's weights at a time, in a buffer the kernel reuses.
+        let mut probs = vec![0.0; if keep { rows * heads } else { 1 } * len * len];
         vectorized(AttentionRows {
             qkv: &values(&qkv),
             len,
@@ -71,30 +73,51 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
 pub(super) struct AttentionTape {
     /// `[rows, L, 3 C H]`.
     qkv: FlexTensor,
-    /// The attention weights, `[rows C L, L]`.
+    /// The attention weights, `[rows C L, L]`, each block of `L x L` transposed: key by query.
     probs: FlexTensor,
     heads: usize,
 }
 
-/// One head's keys or values, or the gradient of its output, laid out `[H, L]` so that loops
-/// over the window's positions run along contiguous memory.
+/// `dim` units at `offset` of every position of `rows` (`len` rows `width` wide), laid out
+/// `[H, L]` so that loops over the window's positions run along contiguous memory.
 #[inline(always)]
-fn gather(qkv: &[f32], width: usize, offset: usize, len: usize, dim: usize, into: &mut [f32]) {
+fn gather(rows: &[f32], width: usize, offset: usize, len: usize, dim: usize, into: &mut [f32]) {
     for s in 0..len {
         for i in 0..dim {
-            into[i * len + s] = qkv[s * width + offset + i];
+            into[i * len + s] = rows[s * width + offset + i];
         }
     }
 }
 
-/// The forward of [`FusedOps::wide_attention`] for a piece of rows.
+/// The inverse of [`gather`]: `[H, L]` back into `dim` units at `offset` of every position.
+#[inline(always)]
+fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, rows: &mut [f32]) {
+    for s in 0..len {
+        for i in 0..dim {
+            rows[s * width + offset + i] = from[i * len + s];
+        }
+    }
+}
+
+/// `acc += a x`, elementwise, in fused multiply-adds.
+#[inline(always)]
+fn add_scaled(acc: &mut [f32], a: f32, x: &[f32]) {
+    for (acc, x) in acc.iter_mut().zip(x) {
+        *acc = a.mul_add(*x, *acc);
+    }
+}
+
+/// The forward of [`FusedOps::wide_attention`] for a piece of rows. Every block of weights is
+/// kept transposed, a column of queries per key, so that each pass runs along the queries: the
+/// softmax's maxima and sums are then elementwise across columns, with no sum across lanes.
+/// (Row by row, at heads 3 wide, merging lanes took more time than multiplying: 1.7x slower.)
 struct AttentionRows<'a> {
     qkv: &'a [f32],
     len: usize,
     heads: usize,
     dim: usize,
     out: &'a mut [f32],
-    /// `[rows, C, L, L]`.
+    /// `[rows, C, L, L]`, key by query; or room for one block, reused by every block.
     probs: &'a mut [f32],
 }
 
@@ -105,33 +128,38 @@ impl WithSimd for AttentionRows<'_> {
     fn with_simd<S: Simd>(self, _: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
-        let (mut keys, mut vals) = (vec![0.0; dim * len], vec![0.0; dim * len]);
-        for (block, probs) in self.probs.chunks_exact_mut(len * len).enumerate() {
+        let (mut queries, mut outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
+        let (mut max, mut total) = (vec![0.0; len], vec![0.0; len]);
+        let kept = self.probs.len();
+        for block in 0..self.out.len() / (len * dim) {
             let (b, c) = (block / heads, block % heads);
+            let probs = &mut self.probs[block * len * len % kept..][..len * len];
             let qkv = &self.qkv[b * len * width..][..len * width];
-            gather(qkv, width, (heads + c) * dim, len, dim, &mut keys);
-            gather(qkv, width, (2 * heads + c) * dim, len, dim, &mut vals);
-            for (t, row) in probs.chunks_exact_mut(len).enumerate() {
-                let q = &qkv[t * width + c * dim..][..dim];
-                row.fill(0.0);
-                for (qi, key) in q.iter().zip(keys.chunks_exact(len)) {
-                    for (r, k) in row.iter_mut().zip(key) {
-                        *r += qi * scale * k;
-                    }
-                }
-                softmax(row);
-                let out = &mut self.out[(b * len + t) * heads * dim + c * dim..][..dim];
-                for (o, val) in out.iter_mut().zip(vals.chunks_exact(len)) {
-                    *o = dot(row, val);
+            gather(qkv, width, c * dim, len, dim, &mut queries);
+            for (s, column) in probs.chunks_exact_mut(len).enumerate() {
+                column.fill(0.0);
+                let key = &qkv[s * width + (heads + c) * dim..][..dim];
+                for (k, query) in key.iter().zip(queries.chunks_exact(len)) {
+                    add_scaled(column, k * scale, query);
                 }
             }
+            softmax_columns(probs, &mut max, &mut total);
+            outs.fill(0.0);
+            for (s, column) in probs.chunks_exact(len).enumerate() {
+                let value = &qkv[s * width + (2 * heads + c) * dim..][..dim];
+                for (v, out) in value.iter().zip(outs.chunks_exact_mut(len)) {
+                    add_scaled(out, *v, column);
+                }
+            }
+            let out = &mut self.out[b * len * heads * dim..][..len * heads * dim];
+            scatter(&outs, heads * dim, c * dim, len, dim, out);
         }
     }
 }
 
 /// The backward of [`AttentionRows`]: with `P` a row of weights and `dP = dO V^T` its
 /// gradient, the scores' gradient is `P (dP - P . dP)`, and those of q, k and v follow by the
-/// rule of each product.
+/// rule of each product. Like the forward, it runs along the queries.
 struct AttentionRowsBackward<'a> {
     qkv: &'a [f32],
     probs: &'a [f32],
@@ -149,71 +177,77 @@ impl WithSimd for AttentionRowsBackward<'_> {
     fn with_simd<S: Simd>(self, _: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
-        let mut buffers = vec![0.0; 4 * dim * len];
-        let (mut dp, mut ds) = (vec![0.0; len], vec![0.0; len]);
+        let (mut queries, mut d_outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
+        let mut d_queries = vec![0.0; dim * len];
+        let (mut d_probs, mut mean, mut d_scores) =
+            (vec![0.0; len * len], vec![0.0; len], vec![0.0; len]);
         for (block, probs) in self.probs.chunks_exact(len * len).enumerate() {
             let (b, c) = (block / heads, block % heads);
             let qkv = &self.qkv[b * len * width..][..len * width];
             let dout = &self.dout[b * len * heads * dim..][..len * heads * dim];
             let dqkv = &mut self.dqkv[b * len * width..][..len * width];
-            buffers.fill(0.0);
-            let (keys, rest) = buffers.split_at_mut(dim * len);
-            let (vals, rest) = rest.split_at_mut(dim * len);
-            let (dkeys, dvals) = rest.split_at_mut(dim * len);
-            gather(qkv, width, (heads + c) * dim, len, dim, keys);
-            gather(qkv, width, (2 * heads + c) * dim, len, dim, vals);
-            for (t, row) in probs.chunks_exact(len).enumerate() {
-                let d_out = &dout[t * heads * dim + c * dim..][..dim];
-                let q = &qkv[t * width + c * dim..][..dim];
-                dp.fill(0.0);
-                let per_unit = d_out.iter().zip(vals.chunks_exact(len));
-                for ((g, val), dval) in per_unit.zip(dvals.chunks_exact_mut(len)) {
-                    for ((d, v), (dv, p)) in dp.iter_mut().zip(val).zip(dval.iter_mut().zip(row)) {
-                        *d += g * v;
-                        *dv += g * p;
-                    }
+            gather(qkv, width, c * dim, len, dim, &mut queries);
+            gather(dout, heads * dim, c * dim, len, dim, &mut d_outs);
+            mean.fill(0.0);
+            let columns = probs.chunks_exact(len).zip(d_probs.chunks_exact_mut(len));
+            for (s, (column, d_column)) in columns.enumerate() {
+                let value = &qkv[s * width + (2 * heads + c) * dim..][..dim];
+                let d_value = &mut dqkv[s * width + (2 * heads + c) * dim..][..dim];
+                d_column.fill(0.0);
+                for ((v, dv), d_out) in value.iter().zip(d_value).zip(d_outs.chunks_exact(len)) {
+                    add_scaled(d_column, *v, d_out);
+                    *dv = dot(column, d_out);
                 }
-                let mean = dot(row, &dp);
-                for ((s, p), d) in ds.iter_mut().zip(row).zip(&dp) {
-                    *s = p * (d - mean) * scale;
-                }
-                let dq = &mut dqkv[t * width + c * dim..][..dim];
-                let per_unit = dq.iter_mut().zip(keys.chunks_exact(len));
-                for ((dqi, key), (qi, dkey)) in
-                    per_unit.zip(q.iter().zip(dkeys.chunks_exact_mut(len)))
-                {
-                    *dqi = dot(&ds, key);
-                    for (dk, s) in dkey.iter_mut().zip(&ds) {
-                        *dk += s * qi;
-                    }
+                for ((m, p), d) in mean.iter_mut().zip(column).zip(&*d_column) {
+                    *m += p * d;
                 }
             }
-            for s in 0..len {
-                for i in 0..dim {
-                    dqkv[s * width + (heads + c) * dim + i] = dkeys[i * len + s];
-                    dqkv[s * width + (2 * heads + c) * dim + i] = dvals[i * len + s];
+            d_queries.fill(0.0);
+            let columns = probs.chunks_exact(len).zip(d_probs.chunks_exact(len));
+            for (s, (column, d_column)) in columns.enumerate() {
+                for (((ds, p), d), m) in d_scores.iter_mut().zip(column).zip(d_column).zip(&mean) {
+                    *ds = p * (d - m) * scale;
+                }
+                let key = &qkv[s * width + (heads + c) * dim..][..dim];
+                let d_key = &mut dqkv[s * width + (heads + c) * dim..][..dim];
+                let per_unit = key.iter().zip(d_key).zip(queries.chunks_exact(len));
+                for (((k, dk), query), d_query) in per_unit.zip(d_queries.chunks_exact_mut(len)) {
+                    add_scaled(d_query, *k, &d_scores);
+                    *dk = dot(&d_scores, query);
                 }
             }
+            scatter(&d_queries, width, c * dim, len, dim, dqkv);
         }
     }
 }
 
-/// A softmax in place, through [`exp`].
+/// The softmax of every row of a block kept transposed (`[L keys, L queries]`), in place,
+/// through [`exp`]; `max` and `total` are scratch, a query wide.
 #[inline(always)]
-fn softmax(row: &mut [f32]) {
-    // A plain comparison rather than `f32::max`, whose NaN handling kept the lanes scalar.
-    let max = fold_lanes(
-        row,
-        row,
-        f32::NEG_INFINITY,
-        |m, x, _| if x > m { x } else { m },
-        f32::max,
-    );
-    for x in row.iter_mut() {
-        *x = exp(*x - max);
+fn softmax_columns(block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
+    let len = max.len();
+    max.fill(f32::NEG_INFINITY);
+    for column in block.chunks_exact(len) {
+        // A plain comparison rather than `f32::max`, whose NaN handling kept the lanes scalar.
+        for (m, x) in max.iter_mut().zip(column) {
+            if *x > *m {
+                *m = *x;
+            }
+        }
     }
-    let total = fold_lanes(row, row, 0.0, |t, x, _| t + x, |a, b| a + b);
-    for x in row.iter_mut() {
-        *x /= total;
+    total.fill(0.0);
+    for column in block.chunks_exact_mut(len) {
+        for ((x, m), t) in column.iter_mut().zip(&*max).zip(total.iter_mut()) {
+            *x = exp(*x - m);
+            *t += *x;
+        }
+    }
+    for t in total.iter_mut() {
+        *t = 1.0 / *t;
+    }
+    for column in block.chunks_exact_mut(len) {
+        for (x, t) in column.iter_mut().zip(&*total) {
+            *x *= t;
+        }
     }
 }

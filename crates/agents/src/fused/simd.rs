@@ -14,25 +14,27 @@ pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
 }
 
 /// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
-/// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`);
-/// within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
+/// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`), in
+/// fused multiply-adds; within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.0, 88.0);
-    let k = (x * std::f32::consts::LOG2_E + 0.5).floor();
-    let r = x - k * LN2_HI - k * LN2_LO;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let er = p * r * r + r + 1.0;
-    // 2^k built in the exponent bits. `k as i32` saturates lane by lane and kept the loop
-    // scalar; adding 1.5 * 2^23 instead leaves the integer k (here within -126..=127) in the
-    // low bits of the sum's mantissa, and integer arithmetic on those bits vectorises.
+    // Adding 1.5 * 2^23 rounds x / ln 2 to the integer k and leaves k (here within
+    // -126..=127) in the low bits of the sum's mantissa: no `floor`, and no `k as i32`, which
+    // saturates lane by lane and kept the loop scalar.
     const SHIFT: f32 = 12_582_912.0;
-    let biased = (k + SHIFT)
+    let x = x.clamp(-87.0, 88.0);
+    let shifted = x.mul_add(std::f32::consts::LOG2_E, SHIFT);
+    let k = shifted - SHIFT;
+    let r = k.mul_add(-LN2_LO, k.mul_add(-LN2_HI, x));
+    let p = 1.987_569_1e-4_f32.mul_add(r, 1.398_199_9e-3);
+    let p = p.mul_add(r, 8.333_452e-3);
+    let p = p.mul_add(r, 4.166_579_6e-2);
+    let p = p.mul_add(r, 1.666_666_5e-1);
+    let p = p.mul_add(r, 0.5);
+    let er = (p * r).mul_add(r, r) + 1.0;
+    let biased = shifted
         .to_bits()
         .wrapping_sub(SHIFT.to_bits())
         .wrapping_add(127);
