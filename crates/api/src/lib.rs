@@ -12,6 +12,7 @@ use serde_json::{Map, Value};
 use utoipa::ToSchema;
 
 mod client;
+pub mod metrics;
 mod spec;
 
 pub use client::{Client, ClientError};

@@ -435,8 +435,8 @@ async fn print_results(client: &Client, experiment: i64) -> anyhow::Result<()> {
             e.id,
             limit,
             e.seed,
-            figure(last("final/test/return").await?),
-            figure(last("final/test/cost").await?),
+            figure(last(polab_api::metrics::FINAL_TEST_RETURN).await?),
+            figure(last(polab_api::metrics::FINAL_TEST_COST).await?),
             e.state.as_str()
         );
     }

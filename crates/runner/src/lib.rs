@@ -15,7 +15,7 @@ use std::time::Duration;
 use polab_agents::events::{EpisodeRecord, Phase};
 use polab_agents::{Backend, Event, FileSink, RunEnd, Sink, TrainConfig, Trainer};
 use polab_api::{
-    Batch, Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Point,
+    Batch, Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Point, metrics,
 };
 use polab_envs::Registry;
 use serde_json::Value;
@@ -235,32 +235,38 @@ impl Metrics {
                 ..
             }) => {
                 // A training episode is known by the step it ended at: stable across resumes.
-                self.point("episode/return", *step, *step, wall_time, *ret);
-                self.point("episode/cost", *step, *step, wall_time, *cost);
-                self.point("episode/length", *step, *step, wall_time, *length as f64);
+                self.point(metrics::EPISODE_RETURN, *step, *step, wall_time, *ret);
+                self.point(metrics::EPISODE_COST, *step, *step, wall_time, *cost);
+                self.point(
+                    metrics::EPISODE_LENGTH,
+                    *step,
+                    *step,
+                    wall_time,
+                    *length as f64,
+                );
             }
             // Evaluation episodes are summarised by their epoch.
             Event::Episode(_) => {}
             Event::Epoch(e) => {
                 let mut p =
                     |name: &str, value: f64| self.point(name, e.epoch, e.step, e.wall_time, value);
-                p("test/return", e.test_return.mean);
-                p("test/return_std", e.test_return.std);
-                p("test/cost", e.test_cost.mean);
-                p("test/cost_std", e.test_cost.std);
-                p("train/return", e.train_return);
-                p("train/cost", e.train_cost);
-                p("alpha", e.alpha);
-                p("sigma", e.sigma);
-                p("loss/q", e.q_loss);
-                p("loss/cost_q", e.cost_q_loss);
-                p("loss/actor", e.actor_loss);
-                p("entropy", e.entropy);
-                p("cost_threshold", e.cost_threshold);
-                p("cumulative/return", e.cumulative_return);
-                p("cumulative/cost", e.cumulative_cost);
-                p("steps_per_second", e.steps_per_second);
-                p("updates", e.updates as f64);
+                p(metrics::TEST_RETURN, e.test_return.mean);
+                p(metrics::TEST_RETURN_STD, e.test_return.std);
+                p(metrics::TEST_COST, e.test_cost.mean);
+                p(metrics::TEST_COST_STD, e.test_cost.std);
+                p(metrics::TRAIN_RETURN, e.train_return);
+                p(metrics::TRAIN_COST, e.train_cost);
+                p(metrics::ALPHA, e.alpha);
+                p(metrics::SIGMA, e.sigma);
+                p(metrics::LOSS_Q, e.q_loss);
+                p(metrics::LOSS_COST_Q, e.cost_q_loss);
+                p(metrics::LOSS_ACTOR, e.actor_loss);
+                p(metrics::ENTROPY, e.entropy);
+                p(metrics::COST_THRESHOLD, e.cost_threshold);
+                p(metrics::CUMULATIVE_RETURN, e.cumulative_return);
+                p(metrics::CUMULATIVE_COST, e.cumulative_cost);
+                p(metrics::STEPS_PER_SECOND, e.steps_per_second);
+                p(metrics::UPDATES, e.updates as f64);
             }
             Event::Finished {
                 step,
@@ -271,13 +277,13 @@ impl Metrics {
                 wall_time,
             } => {
                 let mut p = |name: &str, value: f64| self.point(name, 0, *step, *wall_time, value);
-                p("final/test/return", test_return.mean);
-                p("final/test/return_std", test_return.std);
-                p("final/test/cost", test_cost.mean);
-                p("final/test/cost_std", test_cost.std);
-                p("final/cumulative/return", *cumulative_return);
-                p("final/cumulative/cost", *cumulative_cost);
-                p("final/wall_time", *wall_time);
+                p(metrics::FINAL_TEST_RETURN, test_return.mean);
+                p(metrics::FINAL_TEST_RETURN_STD, test_return.std);
+                p(metrics::FINAL_TEST_COST, test_cost.mean);
+                p(metrics::FINAL_TEST_COST_STD, test_cost.std);
+                p(metrics::FINAL_CUMULATIVE_RETURN, *cumulative_return);
+                p(metrics::FINAL_CUMULATIVE_COST, *cumulative_cost);
+                p(metrics::FINAL_WALL_TIME, *wall_time);
                 self.events
                     .push(serde_json::to_value(event).unwrap_or_default());
             }
