@@ -16,23 +16,16 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use polab_api::{NewToken, Role};
-use rand::RngCore;
 use serde_json::Value;
-use sha2::{Digest, Sha256};
 
-pub mod chart;
-mod error;
-pub mod latex;
-mod routes;
+mod http;
+pub mod results;
 pub mod store;
-pub mod table;
 #[cfg(feature = "testing")]
 pub mod testing;
 
-pub use error::ApiError;
-pub use routes::{openapi, router};
-pub use store::{Dialect, Store, StoreError};
+pub use http::{ApiError, openapi, router};
+pub use store::{Dialect, Store, StoreError, create_token, hash_token};
 
 /// Turns a job's training configuration into its resolved form (every default filled in), or
 /// says why it is invalid. The server has no learner of its own: `polab serve` passes the
@@ -122,28 +115,4 @@ pub async fn serve(
         .await;
     reaper.abort();
     served
-}
-
-/// The hash a token is stored by. Tokens are 256 random bits, so a fast hash suffices: there is
-/// no password to guess, and a slow hash would only slow every request.
-pub fn hash_token(secret: &str) -> String {
-    Sha256::digest(secret.as_bytes())
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
-/// Creates a token; its secret is in the answer and nowhere else.
-pub async fn create_token(store: &Store, role: Role, name: &str) -> Result<NewToken, StoreError> {
-    let mut bytes = [0u8; 32];
-    rand::rng().fill_bytes(&mut bytes);
-    let secret: String = std::iter::once("polab_".to_owned())
-        .chain(bytes.iter().map(|b| format!("{b:02x}")))
-        .collect();
-    let id = store.create_token(&hash_token(&secret), role, name).await?;
-    Ok(NewToken {
-        id,
-        role,
-        token: secret,
-    })
 }

@@ -7,8 +7,8 @@ use std::collections::BTreeMap;
 use polab_api::{Cell, Column, Row, SummaryTable, TableRequest};
 use serde_json::Value;
 
-use crate::chart::group_label;
-use crate::latex;
+use super::chart::group_label;
+use super::latex;
 use crate::store::GroupFigures;
 
 /// Figures taken from each execution's last point of the series: the final evaluation's

@@ -9,7 +9,7 @@ use plotters::prelude::*;
 use polab_api::{Band, Chart, GroupSeries, XAxis};
 use serde_json::{Map, Value};
 
-use crate::latex;
+use super::latex;
 
 /// One group's line, ready to draw.
 #[derive(Debug, Clone, PartialEq)]
@@ -405,7 +405,7 @@ fn register_font() -> Result<(), String> {
             plotters::style::register_font(
                 "sans-serif",
                 FontStyle::Normal,
-                include_bytes!("../assets/DejaVuSans.ttf"),
+                include_bytes!("../../assets/DejaVuSans.ttf"),
             )
             .map_err(|_| "the embedded font does not load".to_owned())
         })

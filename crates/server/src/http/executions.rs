@@ -1,0 +1,94 @@
+//! Executions: the filtered list, one execution, its series and its events.
+
+use axum::Json;
+use axum::extract::{Query, State};
+use polab_api::{ErrorBody, Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series};
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use super::auth::Caller;
+use super::extract::{Answer, Id, Pairs, read_query, unprocessable};
+use crate::AppState;
+
+/// The query of the executions list (documentation only: it is parsed as pairs, so that any
+/// `param.PATH` is accepted).
+#[derive(Deserialize, IntoParams)]
+#[allow(dead_code)]
+pub(super) struct ExecutionQuery {
+    /// Only this execution.
+    id: Option<i64>,
+    /// Only this experiment's.
+    experiment: Option<i64>,
+    /// Only this environment id.
+    env: Option<String>,
+    /// Only this encoder kind.
+    encoder: Option<String>,
+    /// Only this state.
+    state: Option<String>,
+    /// Only executions of experiments with this tag.
+    tag: Option<String>,
+    /// Sort key, `-` in front for descending: id, started_at, ended_at, env, encoder, seed,
+    /// state, attempt.
+    sort: Option<String>,
+    /// Page size, at most 1000.
+    limit: Option<u64>,
+    /// Results to skip.
+    offset: Option<u64>,
+}
+
+/// Executions, filtered (any hyperparameter as `param.PATH=VALUE`), sorted and paged.
+#[utoipa::path(get, path = "/api/executions", params(ExecutionQuery),
+    responses((status = 200, body = Page<Execution>), (status = 422, body = ErrorBody)))]
+pub(super) async fn list_executions(
+    State(state): State<AppState>,
+    caller: Caller,
+    query: Pairs,
+) -> Answer<Page<Execution>> {
+    let pairs = read_query(&state, &caller, query)?;
+    let filter = ExecutionFilter::from_query(&pairs).map_err(unprocessable)?;
+    Ok(Json(state.store.executions(&filter).await?))
+}
+
+/// One execution with its resolved configuration and its series.
+#[utoipa::path(get, path = "/api/executions/{id}", params(("id" = i64, Path)),
+    responses((status = 200, body = ExecutionDetail), (status = 404, body = ErrorBody)))]
+pub(super) async fn get_execution(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(id): Id<i64>,
+) -> Answer<ExecutionDetail> {
+    caller.may_read(&state)?;
+    Ok(Json(state.store.execution(id).await?))
+}
+
+#[derive(Deserialize, IntoParams)]
+pub(super) struct SeriesQuery {
+    /// The series, such as `test/return`.
+    name: String,
+}
+
+/// One metric series of an execution, in full.
+#[utoipa::path(get, path = "/api/executions/{id}/series", params(("id" = i64, Path), SeriesQuery),
+    responses((status = 200, body = Series), (status = 404, body = ErrorBody)))]
+pub(super) async fn execution_series(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(id): Id<i64>,
+    query: Result<Query<SeriesQuery>, axum::extract::rejection::QueryRejection>,
+) -> Answer<Series> {
+    caller.may_read(&state)?;
+    let Query(query) = query?;
+    Ok(Json(state.store.series(id, &query.name).await?))
+}
+
+/// The run events of an execution: start, checkpoints, end.
+#[utoipa::path(get, path = "/api/executions/{id}/events", params(("id" = i64, Path)),
+    responses((status = 200, body = Vec<RunEvent>), (status = 404, body = ErrorBody)))]
+pub(super) async fn execution_events(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(id): Id<i64>,
+) -> Answer<Vec<RunEvent>> {
+    caller.may_read(&state)?;
+    Ok(Json(state.store.events(id).await?))
+}

@@ -1,0 +1,80 @@
+//! The queue as workers see it: claim a job, renew its lease, upload batches, finish.
+
+use axum::Json;
+use axum::extract::State;
+use polab_api::{
+    Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Finish, Heartbeat,
+    HeartbeatResponse, Job, Role,
+};
+
+use super::auth::Caller;
+use super::extract::{Answer, Body, Id};
+use crate::AppState;
+
+/// Leases the next job this worker may run: highest priority first, then oldest; jobs pinned to
+/// another image or version are left to their workers.
+#[utoipa::path(post, path = "/api/jobs/claim", request_body = ClaimRequest,
+    responses((status = 200, body = ClaimResponse)), security(("token" = [])))]
+pub(super) async fn claim(
+    State(state): State<AppState>,
+    caller: Caller,
+    Body(request): Body<ClaimRequest>,
+) -> Answer<ClaimResponse> {
+    caller.require(Role::Worker)?;
+    let claim = state.store.claim(&request, state.settings.lease).await?;
+    Ok(Json(ClaimResponse { claim }))
+}
+
+/// Renews a lease; the answer says whether the job was cancelled. 409 when the attempt no
+/// longer holds the job.
+#[utoipa::path(post, path = "/api/jobs/{id}/heartbeat", params(("id" = i64, Path)),
+    request_body = Heartbeat,
+    responses((status = 200, body = HeartbeatResponse), (status = 409, body = ErrorBody)),
+    security(("token" = [])))]
+pub(super) async fn heartbeat(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(job): Id<i64>,
+    Body(beat): Body<Heartbeat>,
+) -> Answer<HeartbeatResponse> {
+    caller.require(Role::Worker)?;
+    let lease = state.settings.lease;
+    let cancel = state.store.heartbeat(job, beat.attempt, lease).await?;
+    Ok(Json(HeartbeatResponse {
+        cancel,
+        lease_seconds: lease.as_secs_f64(),
+    }))
+}
+
+/// Stores a batch of metrics and events, once however often it is sent. 409 when the attempt
+/// no longer holds the job.
+#[utoipa::path(post, path = "/api/jobs/{id}/batches", params(("id" = i64, Path)),
+    request_body = Batch,
+    responses((status = 200, body = BatchResponse), (status = 409, body = ErrorBody),
+        (status = 422, body = ErrorBody)),
+    security(("token" = [])))]
+pub(super) async fn upload(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(job): Id<i64>,
+    Body(batch): Body<Batch>,
+) -> Answer<BatchResponse> {
+    caller.require(Role::Worker)?;
+    let stored = state.store.ingest(job, &batch).await?;
+    Ok(Json(BatchResponse { stored }))
+}
+
+/// Ends an attempt: succeeded, failed, released back to the queue, or cancelled.
+#[utoipa::path(post, path = "/api/jobs/{id}/finish", params(("id" = i64, Path)),
+    request_body = Finish,
+    responses((status = 200, body = Job), (status = 409, body = ErrorBody)),
+    security(("token" = [])))]
+pub(super) async fn finish(
+    State(state): State<AppState>,
+    caller: Caller,
+    Id(job): Id<i64>,
+    Body(finish): Body<Finish>,
+) -> Answer<Job> {
+    caller.require(Role::Worker)?;
+    Ok(Json(state.store.finish(job, &finish).await?))
+}

@@ -1,0 +1,274 @@
+//! Aggregation in the database: a metric's mean, std and extremes per group and x, and the
+//! per-execution figures of summary tables.
+
+use std::collections::BTreeMap;
+
+use polab_api::ExecutionFilter;
+use serde_json::{Map, Value};
+use sqlx::Row;
+
+use super::sql::Sql;
+use super::{Result, Store, StoreError, json};
+
+/// A group of executions and each one's summary figures, by name (see [`Store::summaries`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupFigures {
+    /// The group's values of the group-by paths.
+    pub key: Map<String, Value>,
+    /// Each execution's figures.
+    pub runs: Vec<BTreeMap<String, f64>>,
+}
+
+/// A downsampled aggregation reads blocks instead of points once each bucket holds this many
+/// blocks of an execution on average: a block then lands in the bucket where it starts, so a
+/// point sits at most one block, a quarter of a bucket or less, from its own bucket.
+const BLOCKS_PER_BUCKET: i64 = 4;
+
+/// The order of groups: by their values path by path, numbers by value (5 before 10), null
+/// first.
+fn key_order(a: &Map<String, Value>, b: &Map<String, Value>) -> std::cmp::Ordering {
+    let rank = |v: &Value| match v {
+        Value::Null => (0, None, String::new()),
+        Value::Number(n) => (1, n.as_f64(), String::new()),
+        Value::String(s) => (2, None, s.clone()),
+        other => (3, None, other.to_string()),
+    };
+    a.values()
+        .zip(b.values())
+        .fold(std::cmp::Ordering::Equal, |order, (x, y)| {
+            order.then_with(|| {
+                let ((kx, nx, sx), (ky, ny, sy)) = (rank(x), rank(y));
+                kx.cmp(&ky)
+                    .then(nx.unwrap_or(0.0).total_cmp(&ny.unwrap_or(0.0)))
+                    .then(sx.cmp(&sy))
+            })
+        })
+}
+
+/// A group's key from its JSON array of values (see `grouped_selection`).
+fn group_key(group_by: &[String], grp: &str) -> Result<Map<String, Value>> {
+    let values: Vec<Value> = json(grp)?;
+    Ok(group_by.iter().cloned().zip(values).collect())
+}
+
+impl Store {
+    /// A metric aggregated over the filtered executions, per group and x, in the database:
+    /// each execution's points are averaged per x (or per bucket of x), then mean, sample
+    /// std, min, max and count are taken over the group's executions.
+    pub async fn aggregate(
+        &self,
+        filter: &ExecutionFilter,
+        aggregation: &polab_api::Aggregation,
+    ) -> Result<Vec<polab_api::GroupSeries>> {
+        use polab_api::XAxis;
+        let group_by = match &aggregation.group_by {
+            Some(paths) => paths.clone(),
+            None => self.varying_settings(filter).await?,
+        };
+        let mut sql = self.grouped_selection(filter, &group_by);
+        let use_blocks = match aggregation.buckets {
+            None => false,
+            Some(0) => return Err(StoreError::Invalid("`buckets` must be at least 1".into())),
+            Some(buckets) => {
+                let (blocks, runs) = self.block_count(filter, &aggregation.metric).await?;
+                blocks >= runs * buckets as i64 * BLOCKS_PER_BUCKET
+            }
+        };
+        // `raw`: one row per point, or per block of points, with its x, count, sum and extremes.
+        if use_blocks {
+            let x = match aggregation.x {
+                XAxis::Step => "b.step",
+                XAxis::Index => "b.idx",
+                XAxis::WallTime => "b.wall_time",
+                XAxis::Episode => {
+                    "CAST(SUM(b.n) OVER (PARTITION BY b.execution_id ORDER BY b.block) - b.n AS BIGINT)"
+                }
+            };
+            sql.push(", raw AS (SELECT sel.grp AS grp, b.execution_id AS eid, ")
+                .push(x)
+                .push(
+                    " AS x, b.n AS n, b.total AS total, b.lo AS lo, b.hi AS hi \
+                       FROM point_blocks b JOIN sel ON b.execution_id = sel.eid WHERE b.name = ",
+                );
+        } else {
+            let x = match aggregation.x {
+                XAxis::Step => "p.step",
+                XAxis::Index => "p.idx",
+                XAxis::WallTime => "p.wall_time",
+                XAxis::Episode => {
+                    "ROW_NUMBER() OVER (PARTITION BY p.execution_id ORDER BY p.idx) - 1"
+                }
+            };
+            sql.push(", raw AS (SELECT sel.grp AS grp, p.execution_id AS eid, ")
+                .push(x)
+                .push(
+                    " AS x, 1 AS n, p.value AS total, p.value AS lo, p.value AS hi \
+                       FROM points p JOIN sel ON p.execution_id = sel.eid WHERE p.name = ",
+                );
+        }
+        sql.bind(aggregation.metric.as_str()).push(")");
+        let x = match aggregation.buckets {
+            None => "x".to_owned(),
+            Some(buckets) => {
+                // Equal buckets over [0, max x]; a hair wider than max / buckets so that the
+                // largest x falls in the last bucket, not one past it.
+                let width = format!(
+                    "(SELECT CASE WHEN MAX(x) > 0 \
+                     THEN CAST(MAX(x) AS DOUBLE PRECISION) * 1.000001 / {buckets} ELSE 1.0 END FROM raw)"
+                );
+                self.dialect.bucket("x", &width)
+            }
+        };
+        sql.push(&format!(
+            ", per_run AS (SELECT grp, eid, {x} AS bx, MIN(x) AS x0, SUM(total) / SUM(n) AS mean, \
+             MIN(lo) AS lo, MAX(hi) AS hi FROM raw GROUP BY grp, eid, bx) \
+             SELECT grp, CAST(MIN(x0) AS DOUBLE PRECISION) AS x, AVG(mean) AS mean, \
+             SUM(mean * mean) AS sq, MIN(lo) AS lo, MAX(hi) AS hi, COUNT(*) AS n \
+             FROM per_run GROUP BY grp, bx ORDER BY grp, bx"
+        ));
+        let mut groups: Vec<polab_api::GroupSeries> = Vec::new();
+        let mut last_key = None;
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let grp: String = row.try_get("grp")?;
+            if last_key.as_ref() != Some(&grp) {
+                groups.push(polab_api::GroupSeries {
+                    key: group_key(&group_by, &grp)?,
+                    ..Default::default()
+                });
+                last_key = Some(grp);
+            }
+            let g = groups
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no group".into()))?;
+            let n = row.try_get::<i64, _>("n")? as u64;
+            let mean: f64 = row.try_get("mean")?;
+            let sq: f64 = row.try_get("sq")?;
+            let var = if n > 1 {
+                ((sq - n as f64 * mean * mean) / (n - 1) as f64).max(0.0)
+            } else {
+                0.0
+            };
+            g.x.push(row.try_get("x")?);
+            g.mean.push(mean);
+            g.std.push(var.sqrt());
+            g.min.push(row.try_get("lo")?);
+            g.max.push(row.try_get("hi")?);
+            g.count.push(n);
+            g.executions = g.executions.max(n);
+        }
+        groups.sort_by(|a, b| key_order(&a.key, &b.key));
+        Ok(groups)
+    }
+
+    /// `WITH sel AS (...)`: the filtered executions (`eid`) with their group's key (`grp`), a
+    /// JSON array of their canonical values of the `group_by` paths.
+    fn grouped_selection(&self, filter: &ExecutionFilter, group_by: &[String]) -> Sql {
+        let mut sql = Sql::new(self.dialect, "WITH sel AS (SELECT e.id AS eid, ");
+        if group_by.is_empty() {
+            sql.push("'[]'");
+        } else {
+            sql.push("'[' || ");
+            for (k, path) in group_by.iter().enumerate() {
+                if k > 0 {
+                    sql.push(" || ',' || ");
+                }
+                sql.push("COALESCE((SELECT jp.value FROM job_params jp WHERE jp.job_id = e.job_id AND jp.path = ")
+                    .bind(path.as_str())
+                    .push("), 'null')");
+            }
+            sql.push(" || ']'");
+        }
+        sql.push(" AS grp FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        sql.push(")");
+        sql
+    }
+
+    /// The figures of a summary table for each filtered execution, by group: the last point
+    /// of each of `last`, the mean over the run of each of `mean` (keyed `NAME` both), and
+    /// `wall_time`, the wall time of the last point of `last[0]`. Groups come in key order.
+    pub async fn summaries(
+        &self,
+        filter: &ExecutionFilter,
+        group_by: &[String],
+        last: &[&str],
+        mean: &[&str],
+    ) -> Result<Vec<GroupFigures>> {
+        let names = |sql: &mut Sql, column: &str, names: &[&str]| {
+            sql.push(&format!(" AND {column} IN ("));
+            for (k, name) in names.iter().enumerate() {
+                if k > 0 {
+                    sql.push(", ");
+                }
+                sql.bind(*name);
+            }
+            sql.push(")");
+        };
+        // Every execution of the selection has a row, so that one with no figures still counts.
+        let mut sql = self.grouped_selection(filter, group_by);
+        sql.push(
+            " SELECT sel.grp AS grp, sel.eid AS eid, p.name AS name, p.value AS value, \
+                  p.wall_time AS wall_time FROM sel LEFT JOIN points p ON p.execution_id = sel.eid",
+        );
+        names(&mut sql, "p.name", last);
+        sql.push(
+            " AND p.idx = (SELECT MAX(q.idx) FROM points q \
+                  WHERE q.execution_id = p.execution_id AND q.name = p.name)",
+        );
+        sql.push(
+            " UNION ALL SELECT sel.grp, sel.eid, b.name, SUM(b.total) / SUM(b.n), 0.0 \
+                  FROM sel JOIN point_blocks b ON b.execution_id = sel.eid WHERE 1 = 1",
+        );
+        names(&mut sql, "b.name", mean);
+        sql.push(" GROUP BY sel.grp, sel.eid, b.name ORDER BY 1, 2");
+        let mut groups: Vec<GroupFigures> = Vec::new();
+        let mut last_seen: Option<(String, i64)> = None;
+        let mut last_group: Option<String> = None;
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let grp: String = row.try_get("grp")?;
+            let eid: i64 = row.try_get("eid")?;
+            if last_group.as_ref() != Some(&grp) {
+                groups.push(GroupFigures {
+                    key: group_key(group_by, &grp)?,
+                    runs: Vec::new(),
+                });
+                last_group = Some(grp.clone());
+            }
+            let runs = &mut groups
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no group".into()))?
+                .runs;
+            if last_seen != Some((grp.clone(), eid)) {
+                runs.push(BTreeMap::new());
+                last_seen = Some((grp, eid));
+            }
+            let figures = runs
+                .last_mut()
+                .ok_or_else(|| StoreError::Corrupt("no execution".into()))?;
+            let Some(name) = row.try_get::<Option<String>, _>("name")? else {
+                continue;
+            };
+            if name == last[0] {
+                figures.insert("wall_time".into(), row.try_get("wall_time")?);
+            }
+            figures.insert(name, row.try_get("value")?);
+        }
+        groups.sort_by(|a, b| key_order(&a.key, &b.key));
+        Ok(groups)
+    }
+
+    /// The blocks of `metric` that the filtered executions hold, and how many executions hold
+    /// any.
+    async fn block_count(&self, filter: &ExecutionFilter, metric: &str) -> Result<(i64, i64)> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT COUNT(*) AS blocks, COUNT(DISTINCT b.execution_id) AS runs \
+             FROM point_blocks b WHERE b.name = ",
+        );
+        sql.bind(metric)
+            .push(" AND b.execution_id IN (SELECT e.id FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        let row = sql.push(")").query().fetch_one(&self.pool).await?;
+        Ok((row.try_get("blocks")?, row.try_get("runs")?))
+    }
+}

@@ -1,0 +1,253 @@
+//! Reads of executions: the filtered list, one execution's detail, its series and events, the
+//! metric names and setting values of a selection.
+
+use polab_api::{Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series, SeriesInfo};
+use serde_json::Value;
+use sqlx::Row;
+use sqlx::any::AnyRow;
+
+use super::sql::Sql;
+use super::{Result, Store, StoreError, canonical, json, parse};
+
+const EXECUTION_COLUMNS: &str = "e.id, e.job_id, e.experiment_id, e.attempt, e.state, e.worker, \
+     e.version, e.image, e.env, e.encoder, e.seed, j.params, e.started_at, e.ended_at, e.error";
+
+fn execution(row: &AnyRow) -> Result<Execution> {
+    Ok(Execution {
+        id: row.try_get("id")?,
+        job_id: row.try_get("job_id")?,
+        experiment_id: row.try_get("experiment_id")?,
+        attempt: row.try_get::<i64, _>("attempt")? as u32,
+        state: parse(&row.try_get::<String, _>("state")?)?,
+        worker: row.try_get("worker")?,
+        version: row.try_get("version")?,
+        image: row.try_get("image")?,
+        env: row.try_get("env")?,
+        encoder: row.try_get("encoder")?,
+        seed: row.try_get::<i64, _>("seed")? as u64,
+        params: json(&row.try_get::<String, _>("params")?)?,
+        started_at: row.try_get("started_at")?,
+        ended_at: row.try_get("ended_at")?,
+        error: row.try_get("error")?,
+    })
+}
+
+impl Store {
+    /// Appends the WHERE clause of a filter over executions `e`.
+    pub(super) fn push_conditions(conditions: &mut Sql, filter: &ExecutionFilter) {
+        conditions.push(" WHERE 1 = 1");
+        if let Some(id) = filter.id {
+            conditions.push(" AND e.id = ").bind(id);
+        }
+        if let Some(id) = filter.experiment {
+            conditions.push(" AND e.experiment_id = ").bind(id);
+        }
+        if let Some(env) = &filter.env {
+            conditions.push(" AND e.env = ").bind(env.as_str());
+        }
+        if let Some(encoder) = &filter.encoder {
+            conditions.push(" AND e.encoder = ").bind(encoder.as_str());
+        }
+        if let Some(state) = filter.state {
+            conditions.push(" AND e.state = ").bind(state.as_str());
+        }
+        if let Some(tag) = &filter.tag {
+            conditions
+                .push(" AND EXISTS (SELECT 1 FROM experiment_tags t WHERE t.experiment_id = e.experiment_id AND t.tag = ")
+                .bind(tag.as_str())
+                .push(")");
+        }
+        for (path, value) in &filter.params {
+            conditions
+                .push(" AND EXISTS (SELECT 1 FROM job_params p WHERE p.job_id = e.job_id AND p.path = ")
+                .bind(path.as_str())
+                .push(" AND p.value = ")
+                .bind(canonical(value))
+                .push(")");
+        }
+    }
+
+    /// Executions matching a filter, sorted and paged.
+    pub async fn executions(&self, filter: &ExecutionFilter) -> Result<Page<Execution>> {
+        let sort = filter.sort.as_deref().unwrap_or("-id");
+        let (column, descending) = match sort.strip_prefix('-') {
+            Some(column) => (column, true),
+            None => (sort, false),
+        };
+        if ![
+            "id",
+            "started_at",
+            "ended_at",
+            "env",
+            "encoder",
+            "seed",
+            "state",
+            "attempt",
+        ]
+        .contains(&column)
+        {
+            return Err(StoreError::Invalid(format!("cannot sort by `{column}`")));
+        }
+        let limit = filter.limit.unwrap_or(100);
+        if limit > 1000 {
+            return Err(StoreError::Invalid("`limit` may be at most 1000".into()));
+        }
+        let direction = if descending { "DESC" } else { "ASC" };
+        let mut count = Sql::new(self.dialect, "SELECT COUNT(*) AS n FROM executions e");
+        Self::push_conditions(&mut count, filter);
+        let total = count
+            .query()
+            .fetch_one(&self.pool)
+            .await?
+            .try_get::<i64, _>("n")? as u64;
+        let mut select = Sql::new(
+            self.dialect,
+            &format!("SELECT {EXECUTION_COLUMNS} FROM executions e JOIN jobs j ON j.id = e.job_id"),
+        );
+        Self::push_conditions(&mut select, filter);
+        select.push(&format!(
+            " ORDER BY e.{column} {direction}, e.id {direction} LIMIT "
+        ));
+        select
+            .bind(limit as i64)
+            .push(" OFFSET ")
+            .bind(filter.offset.unwrap_or(0) as i64);
+        let items = select
+            .query()
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(execution)
+            .collect::<Result<_>>()?;
+        Ok(Page { total, items })
+    }
+
+    /// The settings that vary among the filtered executions, the seed aside: the default
+    /// grouping, which collapses seeds.
+    pub async fn varying_settings(&self, filter: &ExecutionFilter) -> Result<Vec<String>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT p.path FROM job_params p WHERE p.job_id IN (SELECT e.job_id FROM executions e",
+        );
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") GROUP BY p.path HAVING COUNT(DISTINCT p.value) > 1 ORDER BY p.path");
+        let mut paths = Vec::new();
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let path: String = row.try_get("path")?;
+            if path != polab_api::SEED_PATH {
+                paths.push(path);
+            }
+        }
+        Ok(paths)
+    }
+
+    /// The metric names that the filtered executions hold, in order.
+    pub async fn metric_names(&self, filter: &ExecutionFilter) -> Result<Vec<String>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT DISTINCT b.name AS name FROM point_blocks b \
+             WHERE b.execution_id IN (SELECT e.id FROM executions e",
+        );
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") ORDER BY b.name");
+        sql.query()
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| Ok(r.try_get("name")?))
+            .collect()
+    }
+
+    /// The values that the filtered executions' configurations hold at `path`.
+    pub async fn setting_values(&self, filter: &ExecutionFilter, path: &str) -> Result<Vec<Value>> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT DISTINCT p.value AS value FROM job_params p WHERE p.path = ",
+        );
+        sql.bind(path)
+            .push(" AND p.job_id IN (SELECT e.job_id FROM executions e");
+        Self::push_conditions(&mut sql, filter);
+        sql.push(") ORDER BY p.value");
+        sql.query()
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| json(&r.try_get::<String, _>("value")?))
+            .collect()
+    }
+
+    /// One execution with its configuration and the series it holds.
+    pub async fn execution(&self, id: i64) -> Result<ExecutionDetail> {
+        let row = sqlx::query(&format!(
+            "SELECT {EXECUTION_COLUMNS}, j.config FROM executions e JOIN jobs j ON j.id = e.job_id \
+             WHERE e.id = $1"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| StoreError::NotFound(format!("no execution {id}")))?;
+        let series = sqlx::query(
+            "SELECT name, CAST(SUM(n) AS BIGINT) AS n FROM point_blocks WHERE execution_id = $1 \
+             GROUP BY name ORDER BY name",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| {
+            Ok(SeriesInfo {
+                name: r.try_get("name")?,
+                points: r.try_get::<i64, _>("n")? as u64,
+            })
+        })
+        .collect::<Result<_>>()?;
+        Ok(ExecutionDetail {
+            execution: execution(&row)?,
+            config: json(&row.try_get::<String, _>("config")?)?,
+            series,
+        })
+    }
+
+    /// One metric series of an execution, in order.
+    pub async fn series(&self, execution: i64, name: &str) -> Result<Series> {
+        let rows = sqlx::query(
+            "SELECT idx, step, wall_time, value FROM points \
+             WHERE execution_id = $1 AND name = $2 ORDER BY idx",
+        )
+        .bind(execution)
+        .bind(name)
+        .fetch_all(&self.pool)
+        .await?;
+        if rows.is_empty() {
+            self.execution(execution).await?;
+        }
+        let mut series = Series {
+            name: name.to_owned(),
+            ..Series::default()
+        };
+        for row in rows {
+            series.idx.push(row.try_get("idx")?);
+            series.step.push(row.try_get("step")?);
+            series.wall_time.push(row.try_get("wall_time")?);
+            series.value.push(row.try_get("value")?);
+        }
+        Ok(series)
+    }
+
+    /// The run events of an execution, in order.
+    pub async fn events(&self, execution: i64) -> Result<Vec<RunEvent>> {
+        self.execution(execution).await?;
+        sqlx::query("SELECT seq, body FROM events WHERE execution_id = $1 ORDER BY seq, pos")
+            .bind(execution)
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| {
+                Ok(RunEvent {
+                    seq: r.try_get("seq")?,
+                    body: json(&r.try_get::<String, _>("body")?)?,
+                })
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,236 @@
+//! The job queue: every transition of a job's state. A claim leases a queued job to a worker
+//! and opens an execution; heartbeats renew the lease; expired leases requeue (or fail) their
+//! jobs; a restarted server renews every lease; an attempt finishes; an experiment is cancelled.
+
+use std::time::Duration;
+
+use polab_api::{Claim, ClaimRequest, ExecutionState, Experiment, Finish, JobState, Outcome};
+use sqlx::Row;
+
+use super::{Result, Store, StoreError, json, millis, now_ms, parse};
+
+/// What the queue did to expired leases.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Expired {
+    /// Jobs queued again.
+    pub requeued: u64,
+    /// Jobs that failed for good.
+    pub failed: u64,
+}
+
+impl Store {
+    /// Cancels an experiment: queued jobs at once, running ones at their next heartbeat.
+    pub async fn cancel_experiment(&self, id: i64) -> Result<Experiment> {
+        self.experiment(id).await?;
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', updated_at = $2 \
+             WHERE experiment_id = $1 AND state = 'queued'",
+        )
+        .bind(id)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query(
+            "UPDATE jobs SET cancel_requested = 1, updated_at = $2 \
+             WHERE experiment_id = $1 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        self.experiment(id).await
+    }
+
+    /// Requeues the jobs whose lease ran out (or fails them, after `max_attempts` expiries),
+    /// marking their executions lost.
+    pub async fn expire_leases(&self) -> Result<Expired> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let rows = sqlx::query(
+            "UPDATE jobs SET \
+               state = CASE WHEN cancel_requested = 1 THEN 'cancelled' \
+                            WHEN expired + 1 >= max_attempts THEN 'failed' ELSE 'queued' END, \
+               error = CASE WHEN expired + 1 >= max_attempts AND cancel_requested = 0 \
+                            THEN 'the lease expired ' || CAST(expired + 1 AS TEXT) || ' times' \
+                            ELSE error END, \
+               expired = expired + 1, worker = NULL, lease_until = NULL, updated_at = $1 \
+             WHERE state = 'running' AND lease_until < $1 \
+             RETURNING id, attempt, state",
+        )
+        .bind(now)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut expired = Expired::default();
+        for row in &rows {
+            let state: JobState = parse(&row.try_get::<String, _>("state")?)?;
+            match state {
+                JobState::Failed => expired.failed += 1,
+                _ => expired.requeued += 1,
+            }
+            sqlx::query(
+                "UPDATE executions SET state = 'lost', ended_at = $3, \
+                 error = 'the worker stopped renewing its lease' \
+                 WHERE job_id = $1 AND attempt = $2 AND state = 'running'",
+            )
+            .bind(row.try_get::<i64, _>("id")?)
+            .bind(row.try_get::<i64, _>("attempt")?)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(expired)
+    }
+
+    /// Renews every running lease, from now: a restarted server gives its workers a full lease
+    /// to find it again rather than counting its own downtime against them.
+    pub async fn renew_all_leases(&self, lease: Duration) -> Result<u64> {
+        let until = now_ms() + millis(lease);
+        Ok(sqlx::query(
+            "UPDATE jobs SET lease_until = $1 WHERE state = 'running' AND lease_until < $1",
+        )
+        .bind(until)
+        .execute(&self.pool)
+        .await?
+        .rows_affected())
+    }
+
+    /// Leases the next job the worker may run (highest priority, then oldest), or none.
+    pub async fn claim(&self, request: &ClaimRequest, lease: Duration) -> Result<Option<Claim>> {
+        if request.worker.trim().is_empty() {
+            return Err(StoreError::Invalid("a worker needs a name".into()));
+        }
+        self.expire_leases().await?;
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let claim_sql = format!(
+            "UPDATE jobs SET state = 'running', attempt = attempt + 1, worker = $1, \
+               lease_until = $2, updated_at = $3 \
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
+                 AND (pin_image IS NULL OR pin_image = $4) \
+                 AND (pin_version IS NULL OR pin_version = $5) \
+                 ORDER BY priority DESC, id LIMIT 1 {}) \
+             RETURNING id, experiment_id, attempt, env, encoder, seed, config",
+            self.dialect.claim_lock()
+        );
+        let Some(row) = sqlx::query(&claim_sql)
+            .bind(&request.worker)
+            .bind(now + millis(lease))
+            .bind(now)
+            .bind(request.image.clone())
+            .bind(&request.version)
+            .fetch_optional(&mut *tx)
+            .await?
+        else {
+            return Ok(None);
+        };
+        let job_id: i64 = row.try_get("id")?;
+        let attempt: i64 = row.try_get("attempt")?;
+        let execution_id: i64 = sqlx::query(
+            "INSERT INTO executions (job_id, experiment_id, attempt, state, worker, version, \
+             image, env, encoder, seed, started_at) \
+             VALUES ($1, $2, $3, 'running', $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+        )
+        .bind(job_id)
+        .bind(row.try_get::<i64, _>("experiment_id")?)
+        .bind(attempt)
+        .bind(&request.worker)
+        .bind(&request.version)
+        .bind(request.image.clone())
+        .bind(row.try_get::<String, _>("env")?)
+        .bind(row.try_get::<String, _>("encoder")?)
+        .bind(row.try_get::<i64, _>("seed")?)
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await?
+        .try_get("id")?;
+        tx.commit().await?;
+        Ok(Some(Claim {
+            job_id,
+            attempt: attempt as u32,
+            execution_id,
+            config: json(&row.try_get::<String, _>("config")?)?,
+            lease_seconds: lease.as_secs_f64(),
+        }))
+    }
+
+    fn fenced(job: i64, attempt: u32) -> StoreError {
+        StoreError::Fenced(format!(
+            "job {job} is not running under attempt {attempt}: the lease expired, the job \
+             ended, or another attempt holds it"
+        ))
+    }
+
+    /// Renews the lease of `attempt`; says whether the job was cancelled.
+    pub async fn heartbeat(&self, job: i64, attempt: u32, lease: Duration) -> Result<bool> {
+        let now = now_ms();
+        let row = sqlx::query(
+            "UPDATE jobs SET lease_until = $3 \
+             WHERE id = $1 AND attempt = $2 AND state = 'running' AND lease_until >= $4 \
+             RETURNING cancel_requested",
+        )
+        .bind(job)
+        .bind(i64::from(attempt))
+        .bind(now + millis(lease))
+        .bind(now)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| Self::fenced(job, attempt))?;
+        Ok(row.try_get::<i64, _>("cancel_requested")? != 0)
+    }
+
+    /// The execution of the attempt that holds a live lease on the job.
+    pub(super) async fn leased_execution(
+        conn: &mut sqlx::AnyConnection,
+        job: i64,
+        attempt: u32,
+    ) -> Result<i64> {
+        sqlx::query(
+            "SELECT e.id FROM jobs j JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
+             WHERE j.id = $1 AND j.attempt = $2 AND j.state = 'running' AND j.lease_until >= $3",
+        )
+        .bind(job)
+        .bind(i64::from(attempt))
+        .bind(now_ms())
+        .fetch_optional(&mut *conn)
+        .await?
+        .ok_or_else(|| Self::fenced(job, attempt))?
+        .try_get("id")
+        .map_err(StoreError::from)
+    }
+
+    /// Ends an attempt.
+    pub async fn finish(&self, job: i64, finish: &Finish) -> Result<polab_api::Job> {
+        let (job_state, execution_state) = match finish.outcome {
+            Outcome::Succeeded => (JobState::Succeeded, ExecutionState::Succeeded),
+            Outcome::Failed => (JobState::Failed, ExecutionState::Failed),
+            Outcome::Released => (JobState::Queued, ExecutionState::Released),
+            Outcome::Cancelled => (JobState::Cancelled, ExecutionState::Cancelled),
+        };
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let execution = Self::leased_execution(&mut tx, job, finish.attempt).await?;
+        sqlx::query(
+            "UPDATE jobs SET state = $2, error = $3, worker = NULL, lease_until = NULL, \
+             updated_at = $4 WHERE id = $1",
+        )
+        .bind(job)
+        .bind(job_state.as_str())
+        .bind(finish.error.clone())
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        sqlx::query("UPDATE executions SET state = $2, error = $3, ended_at = $4 WHERE id = $1")
+            .bind(execution)
+            .bind(execution_state.as_str())
+            .bind(finish.error.clone())
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        self.job(job).await
+    }
+}
