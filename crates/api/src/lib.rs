@@ -110,6 +110,9 @@ pub enum ExecutionState {
 macro_rules! text_enum {
     ($ty:ty { $($variant:ident => $text:literal),* $(,)? }) => {
         impl $ty {
+            /// Every value, in order.
+            pub const ALL: &[Self] = &[$(Self::$variant),*];
+
             /// The name stored and sent for this value.
             pub fn as_str(self) -> &'static str {
                 match self { $(Self::$variant => $text),* }

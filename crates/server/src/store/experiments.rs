@@ -92,7 +92,7 @@ impl Store {
             let job: i64 = sqlx::query(
                 "INSERT INTO jobs (experiment_id, state, priority, max_attempts, pin_image, \
                  pin_version, env, encoder, seed, params, config, created_at, updated_at) \
-                 VALUES ($1, 'queued', $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $11) RETURNING id",
+                 VALUES ($1, $12, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $11) RETURNING id",
             )
             .bind(id)
             .bind(spec.priority)
@@ -105,6 +105,7 @@ impl Store {
             .bind(Value::Object(params).to_string())
             .bind(config.to_string())
             .bind(now)
+            .bind(JobState::Queued.as_str())
             .fetch_one(&mut *tx)
             .await?
             .try_get("id")?;

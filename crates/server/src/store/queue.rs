@@ -25,19 +25,21 @@ impl Store {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', updated_at = $2 \
-             WHERE experiment_id = $1 AND state = 'queued'",
+            "UPDATE jobs SET state = $3, updated_at = $2 WHERE experiment_id = $1 AND state = $4",
         )
         .bind(id)
         .bind(now)
+        .bind(JobState::Cancelled.as_str())
+        .bind(JobState::Queued.as_str())
         .execute(&mut *tx)
         .await?;
         sqlx::query(
             "UPDATE jobs SET cancel_requested = 1, updated_at = $2 \
-             WHERE experiment_id = $1 AND state = 'running'",
+             WHERE experiment_id = $1 AND state = $3",
         )
         .bind(id)
         .bind(now)
+        .bind(JobState::Running.as_str())
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
@@ -51,16 +53,20 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         let rows = sqlx::query(
             "UPDATE jobs SET \
-               state = CASE WHEN cancel_requested = 1 THEN 'cancelled' \
-                            WHEN expired + 1 >= max_attempts THEN 'failed' ELSE 'queued' END, \
+               state = CASE WHEN cancel_requested = 1 THEN $2 \
+                            WHEN expired + 1 >= max_attempts THEN $3 ELSE $4 END, \
                error = CASE WHEN expired + 1 >= max_attempts AND cancel_requested = 0 \
                             THEN 'the lease expired ' || CAST(expired + 1 AS TEXT) || ' times' \
                             ELSE error END, \
                expired = expired + 1, worker = NULL, lease_until = NULL, updated_at = $1 \
-             WHERE state = 'running' AND lease_until < $1 \
+             WHERE state = $5 AND lease_until < $1 \
              RETURNING id, attempt, state",
         )
         .bind(now)
+        .bind(JobState::Cancelled.as_str())
+        .bind(JobState::Failed.as_str())
+        .bind(JobState::Queued.as_str())
+        .bind(JobState::Running.as_str())
         .fetch_all(&mut *tx)
         .await?;
         let mut expired = Expired::default();
@@ -71,13 +77,15 @@ impl Store {
                 _ => expired.requeued += 1,
             }
             sqlx::query(
-                "UPDATE executions SET state = 'lost', ended_at = $3, \
+                "UPDATE executions SET state = $4, ended_at = $3, \
                  error = 'the worker stopped renewing its lease' \
-                 WHERE job_id = $1 AND attempt = $2 AND state = 'running'",
+                 WHERE job_id = $1 AND attempt = $2 AND state = $5",
             )
             .bind(row.try_get::<i64, _>("id")?)
             .bind(row.try_get::<i64, _>("attempt")?)
             .bind(now)
+            .bind(ExecutionState::Lost.as_str())
+            .bind(ExecutionState::Running.as_str())
             .execute(&mut *tx)
             .await?;
         }
@@ -89,13 +97,14 @@ impl Store {
     /// to find it again rather than counting its own downtime against them.
     pub async fn renew_all_leases(&self, lease: Duration) -> Result<u64> {
         let until = now_ms() + millis(lease);
-        Ok(sqlx::query(
-            "UPDATE jobs SET lease_until = $1 WHERE state = 'running' AND lease_until < $1",
+        Ok(
+            sqlx::query("UPDATE jobs SET lease_until = $1 WHERE state = $2 AND lease_until < $1")
+                .bind(until)
+                .bind(JobState::Running.as_str())
+                .execute(&self.pool)
+                .await?
+                .rows_affected(),
         )
-        .bind(until)
-        .execute(&self.pool)
-        .await?
-        .rows_affected())
     }
 
     /// Leases the next job the worker may run (highest priority, then oldest), or none.
@@ -107,9 +116,9 @@ impl Store {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         let claim_sql = format!(
-            "UPDATE jobs SET state = 'running', attempt = attempt + 1, worker = $1, \
+            "UPDATE jobs SET state = $6, attempt = attempt + 1, worker = $1, \
                lease_until = $2, updated_at = $3 \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
+             WHERE id = (SELECT id FROM jobs WHERE state = $7 \
                  AND (pin_image IS NULL OR pin_image = $4) \
                  AND (pin_version IS NULL OR pin_version = $5) \
                  ORDER BY priority DESC, id LIMIT 1 {}) \
@@ -122,6 +131,8 @@ impl Store {
             .bind(now)
             .bind(request.image.clone())
             .bind(&request.version)
+            .bind(JobState::Running.as_str())
+            .bind(JobState::Queued.as_str())
             .fetch_optional(&mut *tx)
             .await?
         else {
@@ -132,7 +143,7 @@ impl Store {
         let execution_id: i64 = sqlx::query(
             "INSERT INTO executions (job_id, experiment_id, attempt, state, worker, version, \
              image, env, encoder, seed, started_at) \
-             VALUES ($1, $2, $3, 'running', $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+             VALUES ($1, $2, $3, $11, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
         )
         .bind(job_id)
         .bind(row.try_get::<i64, _>("experiment_id")?)
@@ -144,6 +155,7 @@ impl Store {
         .bind(row.try_get::<String, _>("encoder")?)
         .bind(row.try_get::<i64, _>("seed")?)
         .bind(now)
+        .bind(ExecutionState::Running.as_str())
         .fetch_one(&mut *tx)
         .await?
         .try_get("id")?;
@@ -169,13 +181,14 @@ impl Store {
         let now = now_ms();
         let row = sqlx::query(
             "UPDATE jobs SET lease_until = $3 \
-             WHERE id = $1 AND attempt = $2 AND state = 'running' AND lease_until >= $4 \
+             WHERE id = $1 AND attempt = $2 AND state = $5 AND lease_until >= $4 \
              RETURNING cancel_requested",
         )
         .bind(job)
         .bind(i64::from(attempt))
         .bind(now + millis(lease))
         .bind(now)
+        .bind(JobState::Running.as_str())
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| Self::fenced(job, attempt))?;
@@ -190,11 +203,12 @@ impl Store {
     ) -> Result<i64> {
         sqlx::query(
             "SELECT e.id FROM jobs j JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
-             WHERE j.id = $1 AND j.attempt = $2 AND j.state = 'running' AND j.lease_until >= $3",
+             WHERE j.id = $1 AND j.attempt = $2 AND j.state = $4 AND j.lease_until >= $3",
         )
         .bind(job)
         .bind(i64::from(attempt))
         .bind(now_ms())
+        .bind(JobState::Running.as_str())
         .fetch_optional(&mut *conn)
         .await?
         .ok_or_else(|| Self::fenced(job, attempt))?
