@@ -4,20 +4,20 @@
 
 const PAGE_SIZE = 50;
 const POLL_MS = 3000;
-const EXECUTION_STATES = ['running', 'succeeded', 'failed', 'released', 'cancelled', 'lost'];
-const JOB_STATES = ['queued', 'running', 'succeeded', 'failed', 'cancelled'];
+// The server's words (GET /api/vocabulary, loaded before the first view): job and execution
+// states, the keys executions sort by, and the metrics an execution's page charts first.
+let JOB_STATES;
+let EXECUTION_STATES;
+let SORT_COLUMNS;
+let DETAIL_METRICS;
 // The filter keys with a field of their own in the executions form; any other key (param.PATH,
 // id) goes in its free text field.
 const FILTER_FIELDS = ['experiment', 'env', 'encoder', 'state', 'tag'];
 const PAGING_KEYS = ['sort', 'limit', 'offset'];
-// The columns the server sorts by (Store::executions).
-const SORT_COLUMNS = ['id', 'started_at', 'ended_at', 'env', 'encoder', 'seed', 'state', 'attempt'];
 // The chart's own keys: the rest of a compare query is the executions filter.
 const CHART_KEYS = ['metric', 'x', 'group_by', 'band', 'smooth', 'log_x', 'log_y', 'format'];
 // Settings shown in columns of their own (or not at all), left out of the settings column.
 const OWN_COLUMN_PATHS = ['seed', 'env', 'agent.encoder.kind'];
-// The charts an execution's page shows first, of those it has.
-const DETAIL_METRICS = ['test/return', 'test/cost', 'train/return', 'train/cost', 'alpha', 'sigma'];
 
 // ---- DOM and formatting helpers
 
@@ -837,5 +837,21 @@ function route() {
     });
 }
 
-window.addEventListener('hashchange', route);
-route();
+/** Loads the server's vocabulary, then shows the view the address names. */
+async function start() {
+  try {
+    const words = await api('/api/vocabulary');
+    JOB_STATES = words.job_states;
+    EXECUTION_STATES = words.execution_states;
+    SORT_COLUMNS = words.sort_keys;
+    DETAIL_METRICS = words.overview;
+  } catch (e) {
+    const root = document.getElementById('view');
+    root.replaceChildren(el('p', { class: 'error', role: 'alert' }, e.message));
+    return;
+  }
+  window.addEventListener('hashchange', route);
+  route();
+}
+
+start();

@@ -518,13 +518,52 @@ pub struct ExecutionFilter {
     pub tag: Option<String>,
     /// Dotted hyperparameter paths and the JSON value each must have.
     pub params: Vec<(String, Value)>,
-    /// Sort key (`id`, `started_at`, `ended_at`, `env`, `encoder`, `seed`, `state`), `-` in front
-    /// for descending; `-id` when absent.
+    /// Sort key (one of [`SORT_KEYS`]), `-` in front for descending; `-id` when absent.
     pub sort: Option<String>,
     /// Page size (at most 1000; 100 when absent).
     pub limit: Option<u64>,
     /// Results to skip.
     pub offset: Option<u64>,
+}
+
+/// The keys executions sort by (`ExecutionFilter::sort`).
+pub const SORT_KEYS: [&str; 8] = [
+    "id",
+    "started_at",
+    "ended_at",
+    "env",
+    "encoder",
+    "seed",
+    "state",
+    "attempt",
+];
+
+/// The words of the API that a client lists for people: states, sort keys and the metrics
+/// polab's runner records (`GET /api/vocabulary`), so that the web page names none of them
+/// itself.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Vocabulary {
+    /// Every job state.
+    pub job_states: &'static [JobState],
+    /// Every execution state.
+    pub execution_states: &'static [ExecutionState],
+    /// The keys executions sort by.
+    pub sort_keys: [&'static str; 8],
+    /// Every metric polab's runner records.
+    pub metrics: [metrics::Metric; 27],
+    /// The metrics an execution's overview shows first, of those it has.
+    pub overview: [&'static str; 6],
+}
+
+impl Vocabulary {
+    /// This version's vocabulary.
+    pub const CURRENT: Self = Self {
+        job_states: JobState::ALL,
+        execution_states: ExecutionState::ALL,
+        sort_keys: SORT_KEYS,
+        metrics: metrics::ALL,
+        overview: metrics::OVERVIEW,
+    };
 }
 
 impl ExecutionFilter {

@@ -586,6 +586,41 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
             ids.windows(2).all(|w| w[0] > w[1]),
             "newest first by default: {ids:?}"
         );
+
+        // Every sort key the vocabulary gives the page sorts, both ways; no other does.
+        let (status, words) = raw(
+            reqwest::Method::GET,
+            format!("{}/api/vocabulary", s.url()),
+            None,
+            None,
+        )
+        .await;
+        assert_eq!(status, StatusCode::OK);
+        let keys = words["sort_keys"].as_array().expect("sort keys");
+        assert_eq!(keys.len(), polab_api::SORT_KEYS.len());
+        for key in keys {
+            let key = key.as_str().expect("a key");
+            for sort in [key.to_owned(), format!("-{key}")] {
+                let page = s
+                    .anonymous
+                    .executions(&ExecutionFilter {
+                        sort: Some(sort.clone()),
+                        ..f()
+                    })
+                    .await
+                    .unwrap_or_else(|e| panic!("sort={sort}: {e}"));
+                assert_eq!(page.total, 7, "sort={sort}");
+            }
+        }
+        let err = s
+            .anonymous
+            .executions(&ExecutionFilter {
+                sort: Some("colour".into()),
+                ..f()
+            })
+            .await
+            .expect_err("an unknown sort key");
+        assert_eq!(err.status(), Some(StatusCode::UNPROCESSABLE_ENTITY));
     }
 }
 
@@ -703,6 +738,24 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         s.worker.experiments().await.is_ok(),
         "any valid token may read"
     );
+    let (status, words) = raw(
+        reqwest::Method::GET,
+        format!("{}/api/vocabulary", s.url()),
+        None,
+        None,
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "the vocabulary names no data: open");
+    let states: Vec<JobState> =
+        serde_json::from_value(words["job_states"].clone()).expect("states");
+    assert_eq!(states, JobState::ALL);
+    let states: Vec<ExecutionState> =
+        serde_json::from_value(words["execution_states"].clone()).expect("states");
+    assert_eq!(states, ExecutionState::ALL);
+    assert_eq!(
+        words["metrics"].as_array().map(Vec::len),
+        Some(polab_api::metrics::ALL.len())
+    );
 
     let (status, doc) = raw(
         reqwest::Method::GET,
@@ -717,7 +770,7 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         serde_json::to_value(polab_server::openapi()).expect("json")
     );
     let paths = doc["paths"].as_object().expect("paths");
-    assert_eq!(paths.len(), 18, "{:?}", paths.keys().collect::<Vec<_>>());
+    assert_eq!(paths.len(), 19, "{:?}", paths.keys().collect::<Vec<_>>());
     for (path, item) in paths {
         for method in item.as_object().expect("methods").keys() {
             let url = format!("{}{}", s.url(), path.replace("{id}", "1"));

@@ -24,6 +24,7 @@ mod health;
 mod jobs;
 mod results;
 mod tokens;
+mod vocabulary;
 
 pub use error::ApiError;
 
@@ -70,6 +71,7 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(executions::execution_series))
         .routes(routes!(executions::execution_events))
         .routes(routes!(tokens::create_token))
+        .routes(routes!(vocabulary::vocabulary))
 }
 
 /// The OpenAPI document of every route.

@@ -6,7 +6,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use polab_api::{
     Aggregation, COST_LIMIT_PATH, Chart, ErrorBody, ExecutionFilter, Format, GroupSeries,
-    SummaryTable, TableRequest,
+    SummaryTable, TableRequest, metrics,
 };
 use serde::Deserialize;
 use utoipa::IntoParams;
@@ -110,7 +110,7 @@ pub(super) async fn chart(
             ),
         ));
     }
-    let limits = if chart.aggregation.metric.rsplit('/').next() == Some("cost") {
+    let limits = if metrics::is_cost(&chart.aggregation.metric) {
         let values = state.store.setting_values(&filter, COST_LIMIT_PATH).await?;
         values
             .iter()

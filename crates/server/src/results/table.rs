@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use polab_api::{Cell, Column, Row, SummaryTable, TableRequest};
+use polab_api::{Cell, Column, Row, SummaryTable, TableRequest, metrics};
 use serde_json::Value;
 
 use super::chart::group_label;
@@ -13,46 +13,59 @@ use crate::store::GroupFigures;
 
 /// Figures taken from each execution's last point of the series: the final evaluation's
 /// (`final/...`, more episodes, at the end of a run) and the last epoch's.
-pub const LAST: [&str; 9] = [
-    "test/return",
-    "test/cost",
-    "cumulative/return",
-    "cumulative/cost",
-    "final/test/return",
-    "final/test/cost",
-    "final/cumulative/return",
-    "final/cumulative/cost",
-    "final/wall_time",
+pub const LAST: [&str; 10] = [
+    metrics::TEST_RETURN,
+    metrics::TEST_COST,
+    metrics::CUMULATIVE_RETURN,
+    metrics::CUMULATIVE_COST,
+    metrics::WALL_TIME,
+    metrics::FINAL_TEST_RETURN,
+    metrics::FINAL_TEST_COST,
+    metrics::FINAL_CUMULATIVE_RETURN,
+    metrics::FINAL_CUMULATIVE_COST,
+    metrics::FINAL_WALL_TIME,
 ];
 /// Figures averaged over each execution's whole series.
-pub const MEAN: [&str; 2] = ["train/return", "train/cost"];
+pub const MEAN: [&str; 2] = [metrics::TRAIN_RETURN, metrics::TRAIN_COST];
 
 /// The columns in order: key, heading, and the figures that give it, the first an execution
 /// has: a finished run's final evaluation, else (a run cut short or still going) its last
 /// epoch.
 const COLUMNS: [(&str, &str, &[&str]); 7] = [
     (
-        "test/return",
+        metrics::TEST_RETURN,
         "Test return",
-        &["final/test/return", "test/return"],
+        &[metrics::FINAL_TEST_RETURN, metrics::TEST_RETURN],
     ),
-    ("test/cost", "Test cost", &["final/test/cost", "test/cost"]),
-    ("train/return", "Train return (mean)", &["train/return"]),
-    ("train/cost", "Train cost (mean)", &["train/cost"]),
     (
-        "cumulative/return",
+        metrics::TEST_COST,
+        "Test cost",
+        &[metrics::FINAL_TEST_COST, metrics::TEST_COST],
+    ),
+    (
+        metrics::TRAIN_RETURN,
+        "Train return (mean)",
+        &[metrics::TRAIN_RETURN],
+    ),
+    (
+        metrics::TRAIN_COST,
+        "Train cost (mean)",
+        &[metrics::TRAIN_COST],
+    ),
+    (
+        metrics::CUMULATIVE_RETURN,
         "R",
-        &["final/cumulative/return", "cumulative/return"],
+        &[metrics::FINAL_CUMULATIVE_RETURN, metrics::CUMULATIVE_RETURN],
     ),
     (
-        "cumulative/cost",
+        metrics::CUMULATIVE_COST,
         "Z",
-        &["final/cumulative/cost", "cumulative/cost"],
+        &[metrics::FINAL_CUMULATIVE_COST, metrics::CUMULATIVE_COST],
     ),
     (
-        "wall_time",
+        metrics::WALL_TIME,
         "Wall time (s)",
-        &["final/wall_time", "wall_time"],
+        &[metrics::FINAL_WALL_TIME, metrics::WALL_TIME],
     ),
 ];
 

@@ -1,7 +1,9 @@
 //! Reads of executions: the filtered list, one execution's detail, its series and events, the
 //! metric names and setting values of a selection.
 
-use polab_api::{Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series, SeriesInfo};
+use polab_api::{
+    Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, SORT_KEYS, Series, SeriesInfo,
+};
 use serde_json::Value;
 use sqlx::Row;
 use sqlx::any::AnyRow;
@@ -74,18 +76,7 @@ impl Store {
             Some(column) => (column, true),
             None => (sort, false),
         };
-        if ![
-            "id",
-            "started_at",
-            "ended_at",
-            "env",
-            "encoder",
-            "seed",
-            "state",
-            "attempt",
-        ]
-        .contains(&column)
-        {
+        if !SORT_KEYS.contains(&column) {
             return Err(StoreError::Invalid(format!("cannot sort by `{column}`")));
         }
         let limit = filter.limit.unwrap_or(100);
