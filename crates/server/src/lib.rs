@@ -6,7 +6,7 @@
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
 //! use polab_server::{AppState, Settings, Store};
 //! let store = Store::connect("sqlite::memory:").await?;
-//! let state = AppState::new(store, Settings::default(), std::sync::Arc::new(Ok));
+//! let state = AppState::new(store, Settings::default(), std::sync::Arc::new(Ok::<_, String>));
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:8080").await?;
 //! polab_server::serve(listener, state, std::future::pending()).await?;
 //! # Ok(()) }
@@ -27,10 +27,31 @@ pub mod testing;
 pub use http::{ApiError, openapi, router};
 pub use store::{Dialect, Store, StoreError, create_token, hash_token};
 
+/// Why a job's training configuration is invalid, as the check that refused it says.
+#[derive(Debug, thiserror::Error)]
+#[error(transparent)]
+pub struct InvalidConfig(Box<dyn std::error::Error + Send + Sync>);
+
 /// Turns a job's training configuration into its resolved form (every default filled in), or
 /// says why it is invalid. The server has no learner of its own: `polab serve` passes the
-/// agents' check.
-pub type Resolver = Arc<dyn Fn(Value) -> Result<Value, String> + Send + Sync>;
+/// agents' check. Any function from a configuration to a result is one, whatever its error.
+pub trait Resolve: Send + Sync {
+    /// The resolved configuration, or why `config` is invalid.
+    fn resolve(&self, config: Value) -> Result<Value, InvalidConfig>;
+}
+
+impl<F, E> Resolve for F
+where
+    F: Fn(Value) -> Result<Value, E> + Send + Sync,
+    E: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    fn resolve(&self, config: Value) -> Result<Value, InvalidConfig> {
+        self(config).map_err(|e| InvalidConfig(e.into()))
+    }
+}
+
+/// The configuration check a server runs on every submitted job.
+pub type Resolver = Arc<dyn Resolve>;
 
 /// The server's settings.
 #[derive(Debug, Clone)]

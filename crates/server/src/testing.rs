@@ -143,7 +143,7 @@ pub async fn serve(url: &str, settings: Settings, resolve: Resolver) -> TestServ
 /// Accepts the few settings these tests use, fills in the encoder's default, names an unknown
 /// field: the shape of the agents' real check, which the runner's tests exercise.
 pub fn resolver() -> Resolver {
-    Arc::new(|mut config: Value| {
+    Arc::new(|mut config: Value| -> Result<Value, String> {
         let table = config.as_object().ok_or("not a table")?;
         if let Some(key) = table
             .keys()

@@ -1,8 +1,8 @@
 //! Who is calling: the role of the request's bearer token, and what that role may do.
 
 use axum::extract::FromRequestParts;
+use axum::http::header;
 use axum::http::request::Parts;
-use axum::http::{StatusCode, header};
 use polab_api::Role;
 
 use crate::{ApiError, AppState, hash_token};
@@ -22,14 +22,11 @@ impl FromRequestParts<AppState> for Caller {
             .ok()
             .and_then(|v| v.strip_prefix("Bearer "))
             .ok_or_else(|| {
-                ApiError::new(
-                    StatusCode::UNAUTHORIZED,
-                    "the Authorization header must read `Bearer TOKEN`",
-                )
+                ApiError::Unauthorized("the Authorization header must read `Bearer TOKEN`".into())
             })?;
         match state.store.token_role(&hash_token(token.trim())).await? {
             Some(role) => Ok(Self(Some(role))),
-            None => Err(ApiError::new(StatusCode::UNAUTHORIZED, "unknown API token")),
+            None => Err(ApiError::Unauthorized("unknown API token".into())),
         }
     }
 }
@@ -38,29 +35,22 @@ impl Caller {
     pub(super) fn require(&self, needed: Role) -> Result<(), ApiError> {
         match self.0 {
             Some(role) if role.allows(needed) => Ok(()),
-            Some(role) => Err(ApiError::new(
-                StatusCode::FORBIDDEN,
-                format!(
-                    "a {} token may not do this: it needs a {} token",
-                    role.as_str(),
-                    needed.as_str()
-                ),
-            )),
-            None => Err(ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                format!(
-                    "this request needs an API token of role {}",
-                    needed.as_str()
-                ),
-            )),
+            Some(role) => Err(ApiError::Forbidden(format!(
+                "a {} token may not do this: it needs a {} token",
+                role.as_str(),
+                needed.as_str()
+            ))),
+            None => Err(ApiError::Unauthorized(format!(
+                "this request needs an API token of role {}",
+                needed.as_str()
+            ))),
         }
     }
 
     pub(super) fn may_read(&self, state: &AppState) -> Result<(), ApiError> {
         if state.settings.protect_reads && self.0.is_none() {
-            return Err(ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "this server's reads need an API token",
+            return Err(ApiError::Unauthorized(
+                "this server's reads need an API token".into(),
             ));
         }
         Ok(())

@@ -2,7 +2,6 @@
 
 use axum::Json;
 use axum::extract::{FromRequest, FromRequestParts, Query};
-use axum::http::StatusCode;
 
 use super::auth::Caller;
 use crate::{ApiError, AppState};
@@ -33,5 +32,5 @@ pub(super) fn read_query(
 }
 
 pub(super) fn unprocessable(message: impl Into<String>) -> ApiError {
-    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, message)
+    ApiError::Invalid(message.into())
 }

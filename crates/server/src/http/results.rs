@@ -2,7 +2,7 @@
 
 use axum::Json;
 use axum::extract::State;
-use axum::http::{StatusCode, header};
+use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use polab_api::{
     Aggregation, COST_LIMIT_PATH, Chart, ErrorBody, ExecutionFilter, Format, GroupSeries,
@@ -102,13 +102,10 @@ pub(super) async fn chart(
     let (chart, filter) = Chart::from_query(&pairs).map_err(unprocessable)?;
     let groups = state.store.aggregate(&filter, &chart.aggregation).await?;
     if groups.is_empty() {
-        return Err(ApiError::new(
-            StatusCode::NOT_FOUND,
-            format!(
-                "no point of `{}` in the filtered executions (yet)",
-                chart.aggregation.metric
-            ),
-        ));
+        return Err(ApiError::NotFound(format!(
+            "no point of `{}` in the filtered executions (yet)",
+            chart.aggregation.metric
+        )));
     }
     let limits = if chart.aggregation.metric.rsplit('/').next() == Some("cost") {
         let values = state.store.setting_values(&filter, COST_LIMIT_PATH).await?;
@@ -125,7 +122,7 @@ pub(super) async fn chart(
         Format::Csv => figure.csv(),
         _ => figure.svg(),
     }
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e))?;
+    .map_err(ApiError::internal)?;
     Ok(rendered(format, body))
 }
 
@@ -166,11 +163,7 @@ pub(super) async fn summary_table(
     let summary = table::summary_table(&request, group_by, groups).map_err(unprocessable)?;
     Ok(match format {
         Format::Tex => rendered(format, table::tex(&summary)),
-        Format::Csv => rendered(
-            format,
-            table::csv(&summary)
-                .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e))?,
-        ),
+        Format::Csv => rendered(format, table::csv(&summary).map_err(ApiError::internal)?),
         _ => Json(summary).into_response(),
     })
 }

@@ -9,6 +9,7 @@ use sqlx::any::AnyRow;
 
 use super::sql::{Arg, Sql, insert_rows};
 use super::{Result, Store, StoreError, canonical, json, now_ms, parse};
+use crate::Resolve;
 
 const JOB_COLUMNS: &str = "id, experiment_id, state, attempt, params, env, encoder, seed, error";
 
@@ -32,12 +33,12 @@ impl Store {
     pub async fn create_experiment(
         &self,
         spec: &ExperimentSpec,
-        resolve: &(dyn Fn(Value) -> std::result::Result<Value, String> + Send + Sync),
+        resolve: &dyn Resolve,
     ) -> Result<Experiment> {
         let jobs: Vec<JobSpec> = spec.expand().map_err(StoreError::Invalid)?;
         let mut resolved = Vec::with_capacity(jobs.len());
         for (k, job) in jobs.into_iter().enumerate() {
-            let config = resolve(job.config).map_err(|e| {
+            let config = resolve.resolve(job.config).map_err(|e| {
                 let point: Vec<String> = job
                     .params
                     .iter()
