@@ -8,9 +8,9 @@ use serde::de::DeserializeOwned;
 
 use crate::{
     Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
-    ExecutionDetail, ExecutionFilter, Experiment, ExperimentSpec, Finish, Format, GroupSeries,
-    Health, Heartbeat, HeartbeatResponse, Job, NewToken, Page, RunEvent, Series, SummaryTable,
-    TableRequest, TokenRequest,
+    ExecutionDetail, ExecutionFilter, ExecutionId, Experiment, ExperimentId, ExperimentSpec,
+    Finish, Format, GroupSeries, Health, Heartbeat, HeartbeatResponse, Job, JobId, NewToken, Page,
+    RunEvent, Series, SummaryTable, TableRequest, Token, TokenRequest,
 };
 
 /// Why a call failed.
@@ -59,12 +59,12 @@ impl ClientError {
 pub struct Client {
     http: reqwest::Client,
     base: String,
-    token: Option<String>,
+    token: Option<Token>,
 }
 
 impl Client {
     /// A client of the server at `base` (such as `http://127.0.0.1:8080`).
-    pub fn new(base: &str, token: Option<String>) -> Self {
+    pub fn new(base: &str, token: Option<Token>) -> Self {
         let http = reqwest::Client::builder()
             .timeout(Duration::from_secs(60))
             .connect_timeout(Duration::from_secs(5))
@@ -85,7 +85,7 @@ impl Client {
     fn request(&self, method: reqwest::Method, path: &str) -> RequestBuilder {
         let builder = self.http.request(method, format!("{}{path}", self.base));
         match &self.token {
-            Some(token) => builder.bearer_auth(token),
+            Some(token) => builder.bearer_auth(token.expose()),
             None => builder,
         }
     }
@@ -147,18 +147,18 @@ impl Client {
     }
 
     /// `GET /api/experiments/{id}`.
-    pub async fn experiment(&self, id: i64) -> Result<Experiment, ClientError> {
+    pub async fn experiment(&self, id: ExperimentId) -> Result<Experiment, ClientError> {
         self.get(&format!("/api/experiments/{id}")).await
     }
 
     /// `GET /api/experiments/{id}/jobs`.
-    pub async fn jobs(&self, experiment: i64) -> Result<Vec<Job>, ClientError> {
+    pub async fn jobs(&self, experiment: ExperimentId) -> Result<Vec<Job>, ClientError> {
         self.get(&format!("/api/experiments/{experiment}/jobs"))
             .await
     }
 
     /// `POST /api/experiments/{id}/cancel`.
-    pub async fn cancel(&self, id: i64) -> Result<Experiment, ClientError> {
+    pub async fn cancel(&self, id: ExperimentId) -> Result<Experiment, ClientError> {
         self.post(&format!("/api/experiments/{id}/cancel"), &())
             .await
     }
@@ -171,19 +171,19 @@ impl Client {
     /// `POST /api/jobs/{id}/heartbeat`: renews the lease.
     pub async fn heartbeat(
         &self,
-        job: i64,
+        job: JobId,
         beat: &Heartbeat,
     ) -> Result<HeartbeatResponse, ClientError> {
         self.post(&format!("/api/jobs/{job}/heartbeat"), beat).await
     }
 
     /// `POST /api/jobs/{id}/batches`: uploads metrics.
-    pub async fn upload(&self, job: i64, batch: &Batch) -> Result<BatchResponse, ClientError> {
+    pub async fn upload(&self, job: JobId, batch: &Batch) -> Result<BatchResponse, ClientError> {
         self.post(&format!("/api/jobs/{job}/batches"), batch).await
     }
 
     /// `POST /api/jobs/{id}/finish`: ends the attempt.
-    pub async fn finish(&self, job: i64, finish: &Finish) -> Result<Job, ClientError> {
+    pub async fn finish(&self, job: JobId, finish: &Finish) -> Result<Job, ClientError> {
         self.post(&format!("/api/jobs/{job}/finish"), finish).await
     }
 
@@ -266,12 +266,12 @@ impl Client {
     }
 
     /// `GET /api/executions/{id}`.
-    pub async fn execution(&self, id: i64) -> Result<ExecutionDetail, ClientError> {
+    pub async fn execution(&self, id: ExecutionId) -> Result<ExecutionDetail, ClientError> {
         self.get(&format!("/api/executions/{id}")).await
     }
 
     /// `GET /api/executions/{id}/series?name=...`: one metric series in full.
-    pub async fn series(&self, execution: i64, name: &str) -> Result<Series, ClientError> {
+    pub async fn series(&self, execution: ExecutionId, name: &str) -> Result<Series, ClientError> {
         Self::send(
             self.request(
                 reqwest::Method::GET,
@@ -283,7 +283,7 @@ impl Client {
     }
 
     /// `GET /api/executions/{id}/events`.
-    pub async fn events(&self, execution: i64) -> Result<Vec<RunEvent>, ClientError> {
+    pub async fn events(&self, execution: ExecutionId) -> Result<Vec<RunEvent>, ClientError> {
         self.get(&format!("/api/executions/{execution}/events"))
             .await
     }

@@ -12,9 +12,11 @@ use serde_json::{Map, Value};
 use utoipa::ToSchema;
 
 mod client;
+mod ids;
 mod spec;
 
 pub use client::{Client, ClientError};
+pub use ids::{ExecutionId, ExperimentId, JobId, Token, TokenId};
 pub use spec::{COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
 
 /// The header-free error body of every 4xx and 5xx answer.
@@ -158,7 +160,7 @@ text_enum!(Role { Worker => "worker", Submitter => "submitter", Admin => "admin"
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Experiment {
     /// Its id.
-    pub id: i64,
+    pub id: ExperimentId,
     /// Its name.
     pub name: String,
     /// Its labels.
@@ -213,9 +215,9 @@ impl JobCounts {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Job {
     /// Its id.
-    pub id: i64,
+    pub id: JobId,
     /// The experiment it belongs to.
-    pub experiment_id: i64,
+    pub experiment_id: ExperimentId,
     /// Its state.
     pub state: JobState,
     /// Claims so far; the current or last execution's attempt number.
@@ -250,11 +252,11 @@ pub struct ClaimRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Claim {
     /// The job.
-    pub job_id: i64,
+    pub job_id: JobId,
     /// The attempt this lease is for: every later call about the job names it.
     pub attempt: u32,
     /// The execution that records this attempt.
-    pub execution_id: i64,
+    pub execution_id: ExecutionId,
     /// The resolved training configuration.
     #[schema(value_type = Object)]
     pub config: Value,
@@ -358,11 +360,11 @@ pub struct Finish {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Execution {
     /// Its id.
-    pub id: i64,
+    pub id: ExecutionId,
     /// The job.
-    pub job_id: i64,
+    pub job_id: JobId,
     /// The experiment.
-    pub experiment_id: i64,
+    pub experiment_id: ExperimentId,
     /// The attempt number.
     pub attempt: u32,
     /// Its state.
@@ -480,11 +482,11 @@ pub struct TokenRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct NewToken {
     /// Its id.
-    pub id: i64,
+    pub id: TokenId,
     /// What it may do.
     pub role: Role,
     /// The secret, for `Authorization: Bearer ...`.
-    pub token: String,
+    pub token: Token,
 }
 
 /// The server's version and settings a client may need.
@@ -504,9 +506,9 @@ pub struct Health {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ExecutionFilter {
     /// Only this execution.
-    pub id: Option<i64>,
+    pub id: Option<ExecutionId>,
     /// Only this experiment's.
-    pub experiment: Option<i64>,
+    pub experiment: Option<ExperimentId>,
     /// Only this environment id.
     pub env: Option<String>,
     /// Only this encoder kind.
@@ -559,8 +561,8 @@ impl ExecutionFilter {
         };
         for (k, v) in pairs {
             match k.as_str() {
-                "id" => f.id = Some(int(k, v)? as i64),
-                "experiment" => f.experiment = Some(int(k, v)? as i64),
+                "id" => f.id = Some(ExecutionId(int(k, v)? as i64)),
+                "experiment" => f.experiment = Some(ExperimentId(int(k, v)? as i64)),
                 "env" => f.env = Some(v.clone()),
                 "encoder" => f.encoder = Some(v.clone()),
                 "state" => f.state = Some(v.parse()?),
@@ -587,7 +589,7 @@ mod tests {
     #[test]
     fn filters_round_trip_through_the_query() {
         let f = ExecutionFilter {
-            experiment: Some(3),
+            experiment: Some(ExperimentId(3)),
             env: Some("POCanon16-v0".into()),
             state: Some(ExecutionState::Lost),
             params: vec![

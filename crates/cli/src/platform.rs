@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use polab_api::{Client, ExecutionFilter, ExperimentSpec, Role};
+use polab_api::{Client, ExecutionFilter, ExperimentId, ExperimentSpec, Role, Token};
 use polab_runner::{WorkerConfig, resolve_config};
 use polab_server::{AppState, Settings, Store};
 use serde_json::json;
@@ -22,7 +22,7 @@ pub struct ServerArgs {
     server: String,
     /// An API token.
     #[arg(long, env = "POLAB_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    token: Option<Token>,
 }
 
 impl ServerArgs {
@@ -241,7 +241,7 @@ pub fn token(command: TokenCommand) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = database.open().await?;
         let token = polab_server::create_token(&store, role, &name).await?;
-        println!("{}", token.token);
+        println!("{}", token.token.expose());
         Ok(())
     })
 }
@@ -267,7 +267,11 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
 /// `polab status`.
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
-        let e = args.server.client().experiment(args.experiment).await?;
+        let e = args
+            .server
+            .client()
+            .experiment(ExperimentId(args.experiment))
+            .await?;
         let j = e.jobs;
         println!("experiment {} `{}`", e.id, e.name);
         println!(
@@ -407,7 +411,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     })
 }
 
-async fn print_results(client: &Client, experiment: i64) -> anyhow::Result<()> {
+async fn print_results(client: &Client, experiment: ExperimentId) -> anyhow::Result<()> {
     let filter = ExecutionFilter {
         experiment: Some(experiment),
         sort: Some("id".into()),

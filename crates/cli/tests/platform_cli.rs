@@ -7,7 +7,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use polab_api::{Client, ExecutionFilter, ExecutionState, JobState, Role};
+use polab_api::{
+    Client, ExecutionFilter, ExecutionId, ExecutionState, ExperimentId, JobState, Role,
+};
 use polab_server::Settings;
 use polab_server::testing::{TestServer, database, serve, serve_at};
 use reqwest::StatusCode;
@@ -117,15 +119,17 @@ async fn worker_token(s: &TestServer) -> String {
         .await
         .expect("a token")
         .token
+        .expose()
+        .to_owned()
 }
 
-async fn submit_tiny(s: &TestServer) -> i64 {
+async fn submit_tiny(s: &TestServer) -> ExperimentId {
     let spec = toml::from_str(TINY).expect("the spec parses");
     s.submitter.submit(&spec).await.expect("submitted").id
 }
 
 /// The first execution of the experiment once it has reported an epoch.
-async fn first_epoch(client: &Client, experiment: i64) -> i64 {
+async fn first_epoch(client: &Client, experiment: ExperimentId) -> ExecutionId {
     let started = Instant::now();
     loop {
         let page = client
@@ -149,7 +153,7 @@ async fn first_epoch(client: &Client, experiment: i64) -> i64 {
     }
 }
 
-async fn executions(client: &Client, experiment: i64) -> Vec<polab_api::Execution> {
+async fn executions(client: &Client, experiment: ExperimentId) -> Vec<polab_api::Execution> {
     client
         .executions(&ExecutionFilter {
             experiment: Some(experiment),
@@ -162,7 +166,7 @@ async fn executions(client: &Client, experiment: i64) -> Vec<polab_api::Executio
 }
 
 /// The finished execution holds every epoch once and the final evaluation.
-async fn assert_complete(client: &Client, execution: i64) {
+async fn assert_complete(client: &Client, execution: ExecutionId) {
     let series = client
         .series(execution, "test/return")
         .await
@@ -192,7 +196,8 @@ async fn a_worker_killed_mid_job_loses_its_lease_and_another_finishes_the_job() 
             polab_server::create_token(&s.store, Role::Submitter, "t")
                 .await
                 .expect("t")
-                .token,
+                .token
+                .expose(),
         )
         .output()
         .expect("polab submit");
@@ -206,7 +211,7 @@ async fn a_worker_killed_mid_job_loses_its_lease_and_another_finishes_the_job() 
         stdout.contains("experiment 1 `tiny`: 1 jobs queued"),
         "{stdout}"
     );
-    let experiment = 1;
+    let experiment = ExperimentId(1);
 
     let dirs = tempfile::tempdir().expect("dirs");
     let mut a = worker(&s.url(), &token, &dirs.path().join("a"), "a", false);

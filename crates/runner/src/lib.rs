@@ -15,7 +15,7 @@ use std::time::Duration;
 use polab_agents::events::{EpisodeRecord, Phase};
 use polab_agents::{Backend, Event, FileSink, RunEnd, Sink, TrainConfig, Trainer};
 use polab_api::{
-    Batch, Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Point,
+    Batch, Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Point, Token,
 };
 use polab_envs::Registry;
 use serde_json::Value;
@@ -44,7 +44,7 @@ pub struct WorkerConfig {
     /// The server's address.
     pub server: String,
     /// A token of role worker.
-    pub token: Option<String>,
+    pub token: Option<Token>,
     /// The worker's name; slots add `/N`.
     pub name: String,
     /// Jobs at a time.
@@ -68,7 +68,7 @@ pub struct WorkerConfig {
 impl WorkerConfig {
     /// Settings for `server` with the defaults: one slot, a work directory under the system's
     /// temporary directory, named after the host and process.
-    pub fn new(server: &str, token: Option<String>) -> Self {
+    pub fn new(server: &str, token: Option<Token>) -> Self {
         let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
         Self {
             server: server.to_owned(),
@@ -382,7 +382,7 @@ async fn run_job(
 ) -> Result<WorkSummary, WorkError> {
     let job = claim.job_id;
     let attempt = claim.attempt;
-    tracing::info!(job, attempt, "claimed");
+    tracing::info!(%job, attempt, "claimed");
     let dir = config.work_dir.join(format!("job-{job}"));
     let reason = Arc::new(AtomicU8::new(KEEP_GOING));
     let stop_flag: Arc<OnceLock<Arc<AtomicBool>>> = Arc::default();
@@ -445,9 +445,9 @@ async fn run_job(
                     );
                 }
                 Ok(_) => {}
-                Err(e) if e.is_transient() => tracing::warn!(job, error = %e, "heartbeat failed"),
+                Err(e) if e.is_transient() => tracing::warn!(%job, error = %e, "heartbeat failed"),
                 Err(e) => {
-                    tracing::warn!(job, error = %e, "lost the lease");
+                    tracing::warn!(%job, error = %e, "lost the lease");
                     beat_reason.store(STOP_LOST, Ordering::Relaxed);
                     return;
                 }
@@ -488,7 +488,7 @@ async fn run_job(
             Ok(_) => seq += 1,
             Err(e) => {
                 // Fenced out (409) or refused: this attempt can no longer report.
-                tracing::warn!(job, error = %e, "the server refused a batch");
+                tracing::warn!(%job, error = %e, "the server refused a batch");
                 reason.store(STOP_LOST, Ordering::Relaxed);
                 lost = true;
             }
@@ -500,7 +500,7 @@ async fn run_job(
     let why = reason.load(Ordering::Relaxed);
     let (outcome, error) = match (&ended, why) {
         _ if lost || why == STOP_LOST => {
-            tracing::warn!(job, attempt, "gave the job up: another attempt holds it");
+            tracing::warn!(%job, attempt, "gave the job up: another attempt holds it");
             return Ok(WorkSummary {
                 lost: 1,
                 ..Default::default()
@@ -519,14 +519,14 @@ async fn run_job(
     match patiently(|| client.finish(job, &finish)).await {
         Ok(_) => {}
         Err(e) => {
-            tracing::warn!(job, error = %e, "the server refused the job's end");
+            tracing::warn!(%job, error = %e, "the server refused the job's end");
             return Ok(WorkSummary {
                 lost: 1,
                 ..Default::default()
             });
         }
     }
-    tracing::info!(job, attempt, outcome = ?outcome, "finished");
+    tracing::info!(%job, attempt, outcome = ?outcome, "finished");
     // A finished job's checkpoints are of no more use; a released one's are resumed from.
     if outcome != Outcome::Released {
         let _ = std::fs::remove_dir_all(&dir);

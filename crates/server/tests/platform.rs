@@ -128,7 +128,7 @@ async fn eight_workers_racing_for_200_jobs_run_each_exactly_once() {
         for w in workers {
             ran.extend(w.await.expect("a worker"));
         }
-        let distinct: BTreeSet<i64> = ran.iter().copied().collect();
+        let distinct: BTreeSet<polab_api::JobId> = ran.iter().copied().collect();
         assert_eq!(ran.len(), 200, "{dialect:?}: every claim ran one job");
         assert_eq!(distinct.len(), 200, "{dialect:?}: no job ran twice");
         let done = s.anonymous.experiment(e.id).await.expect("experiment");
@@ -380,11 +380,15 @@ async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
         let token = polab_server::create_token(&s.store, polab_api::Role::Admin, "t")
             .await
             .expect("token")
-            .token;
+            .token
+            .expose()
+            .to_owned();
         let worker = polab_server::create_token(&s.store, polab_api::Role::Worker, "w")
             .await
             .expect("token")
-            .token;
+            .token
+            .expose()
+            .to_owned();
         let url = |path: &str| format!("{}{path}", s.url());
         let post = reqwest::Method::POST;
         let get = reqwest::Method::GET;
@@ -581,7 +585,7 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
             [1, 1]
         );
         let newest = s.anonymous.executions(&f()).await.expect("a page");
-        let ids: Vec<i64> = newest.items.iter().map(|e| e.id).collect();
+        let ids: Vec<polab_api::ExecutionId> = newest.items.iter().map(|e| e.id).collect();
         assert!(
             ids.windows(2).all(|w| w[0] > w[1]),
             "newest first by default: {ids:?}"

@@ -169,7 +169,7 @@ async fn charts_tables_and_metrics_over_http_on_both_stores() {
             "no band"
         );
         let one = ExecutionFilter {
-            id: Some(1),
+            id: Some(polab_api::ExecutionId(1)),
             ..Default::default()
         };
         let single = s

@@ -5,7 +5,7 @@ use std::borrow::Cow;
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
-use polab_api::{ExecutionFilter, ExecutionState, JobState};
+use polab_api::{ExecutionFilter, ExecutionId, ExecutionState, ExperimentId, JobId, JobState};
 use polab_server::testing::{DIALECTS, database};
 use polab_server::{Dialect, Store};
 use sqlx::migrate::Migrator;
@@ -233,16 +233,19 @@ async fn the_state_checks_migration_keeps_every_job_and_execution() {
         conn.close().await.expect("closed");
 
         let store = Store::connect(&db.url).await.expect("the store migrates");
-        let jobs = store.jobs(e).await.expect("the jobs");
+        let jobs = store.jobs(ExperimentId(e)).await.expect("the jobs");
         let states: Vec<_> = jobs.iter().map(|j| (j.id, j.state)).collect();
         assert_eq!(
             states,
-            [(queued, JobState::Queued), (running, JobState::Running)],
+            [
+                (JobId(queued), JobState::Queued),
+                (JobId(running), JobState::Running)
+            ],
             "{dialect:?}"
         );
         let executions = store
             .executions(&ExecutionFilter {
-                experiment: Some(e),
+                experiment: Some(ExperimentId(e)),
                 sort: Some("id".into()),
                 ..Default::default()
             })
@@ -252,11 +255,14 @@ async fn the_state_checks_migration_keeps_every_job_and_execution() {
         assert_eq!(
             states,
             [
-                (lost, ExecutionState::Lost),
-                (live, ExecutionState::Running)
+                (ExecutionId(lost), ExecutionState::Lost),
+                (ExecutionId(live), ExecutionState::Running)
             ]
         );
-        let series = store.series(live, "test/return").await.expect("the series");
+        let series = store
+            .series(ExecutionId(live), "test/return")
+            .await
+            .expect("the series");
         assert_eq!(series.value, [5.0]);
         if dialect == Dialect::Sqlite {
             let mut conn = connect(&db.url).await;

@@ -2,7 +2,9 @@
 
 use axum::Json;
 use axum::extract::{Query, State};
-use polab_api::{ErrorBody, Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series};
+use polab_api::{
+    ErrorBody, Execution, ExecutionDetail, ExecutionFilter, ExecutionId, Page, RunEvent, Series,
+};
 use serde::Deserialize;
 use utoipa::IntoParams;
 
@@ -55,7 +57,7 @@ pub(super) async fn list_executions(
 pub(super) async fn get_execution(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
 ) -> Answer<ExecutionDetail> {
     caller.may_read(&state)?;
     Ok(Json(state.store.execution(id).await?))
@@ -73,7 +75,7 @@ pub(super) struct SeriesQuery {
 pub(super) async fn execution_series(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
     query: Result<Query<SeriesQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Answer<Series> {
     caller.may_read(&state)?;
@@ -87,7 +89,7 @@ pub(super) async fn execution_series(
 pub(super) async fn execution_events(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
 ) -> Answer<Vec<RunEvent>> {
     caller.may_read(&state)?;
     Ok(Json(state.store.events(id).await?))

@@ -2,7 +2,7 @@
 
 use axum::Json;
 use axum::extract::State;
-use polab_api::{ErrorBody, Experiment, ExperimentSpec, Job, Role};
+use polab_api::{ErrorBody, Experiment, ExperimentId, ExperimentSpec, Job, Role};
 
 use super::auth::Caller;
 use super::extract::{Answer, Body, Id};
@@ -39,7 +39,7 @@ pub(super) async fn list_experiments(
 pub(super) async fn get_experiment(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Experiment> {
     caller.may_read(&state)?;
     Ok(Json(state.store.experiment(id).await?))
@@ -51,7 +51,7 @@ pub(super) async fn get_experiment(
 pub(super) async fn experiment_jobs(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Vec<Job>> {
     caller.may_read(&state)?;
     Ok(Json(state.store.jobs(id).await?))
@@ -64,7 +64,7 @@ pub(super) async fn experiment_jobs(
 pub(super) async fn cancel_experiment(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Experiment> {
     caller.require(Role::Submitter)?;
     Ok(Json(state.store.cancel_experiment(id).await?))

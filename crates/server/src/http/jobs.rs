@@ -4,7 +4,7 @@ use axum::Json;
 use axum::extract::State;
 use polab_api::{
     Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Finish, Heartbeat,
-    HeartbeatResponse, Job, Role,
+    HeartbeatResponse, Job, JobId, Role,
 };
 
 use super::auth::Caller;
@@ -34,7 +34,7 @@ pub(super) async fn claim(
 pub(super) async fn heartbeat(
     State(state): State<AppState>,
     caller: Caller,
-    Id(job): Id<i64>,
+    Id(job): Id<JobId>,
     Body(beat): Body<Heartbeat>,
 ) -> Answer<HeartbeatResponse> {
     caller.require(Role::Worker)?;
@@ -56,7 +56,7 @@ pub(super) async fn heartbeat(
 pub(super) async fn upload(
     State(state): State<AppState>,
     caller: Caller,
-    Id(job): Id<i64>,
+    Id(job): Id<JobId>,
     Body(batch): Body<Batch>,
 ) -> Answer<BatchResponse> {
     caller.require(Role::Worker)?;
@@ -72,7 +72,7 @@ pub(super) async fn upload(
 pub(super) async fn finish(
     State(state): State<AppState>,
     caller: Caller,
-    Id(job): Id<i64>,
+    Id(job): Id<JobId>,
     Body(finish): Body<Finish>,
 ) -> Answer<Job> {
     caller.require(Role::Worker)?;

@@ -1,7 +1,8 @@
 //! Experiments: a submission expanded into its jobs, all or nothing; experiments and jobs read back.
 
 use polab_api::{
-    ENCODER_PATH, ENV_PATH, Experiment, ExperimentSpec, JobCounts, JobSpec, JobState, flatten,
+    ENCODER_PATH, ENV_PATH, Experiment, ExperimentId, ExperimentSpec, JobCounts, JobId, JobSpec,
+    JobState, flatten,
 };
 use serde_json::{Map, Value};
 use sqlx::Row;
@@ -15,8 +16,8 @@ const JOB_COLUMNS: &str = "id, experiment_id, state, attempt, params, env, encod
 
 fn job(row: &AnyRow) -> Result<polab_api::Job> {
     Ok(polab_api::Job {
-        id: row.try_get("id")?,
-        experiment_id: row.try_get("experiment_id")?,
+        id: JobId(row.try_get("id")?),
+        experiment_id: ExperimentId(row.try_get("experiment_id")?),
         state: parse(&row.try_get::<String, _>("state")?)?,
         attempt: row.try_get::<i64, _>("attempt")? as u32,
         params: json::<Map<String, Value>>(&row.try_get::<String, _>("params")?)?,
@@ -125,10 +126,13 @@ impl Store {
             .await?;
         }
         tx.commit().await?;
-        self.experiment(id).await
+        self.experiment(ExperimentId(id)).await
     }
 
-    async fn job_counts(&self, experiment: Option<i64>) -> Result<Vec<(i64, JobCounts)>> {
+    async fn job_counts(
+        &self,
+        experiment: Option<ExperimentId>,
+    ) -> Result<Vec<(ExperimentId, JobCounts)>> {
         let mut sql = Sql::new(
             self.dialect,
             "SELECT experiment_id, state, COUNT(*) AS n FROM jobs",
@@ -137,9 +141,9 @@ impl Store {
             sql.push(" WHERE experiment_id = ").bind(id);
         }
         sql.push(" GROUP BY experiment_id, state ORDER BY experiment_id");
-        let mut counts: Vec<(i64, JobCounts)> = Vec::new();
+        let mut counts: Vec<(ExperimentId, JobCounts)> = Vec::new();
         for row in sql.query().fetch_all(&self.pool).await? {
-            let id: i64 = row.try_get("experiment_id")?;
+            let id = ExperimentId(row.try_get("experiment_id")?);
             let state: JobState = parse(&row.try_get::<String, _>("state")?)?;
             let n = row.try_get::<i64, _>("n")? as u64;
             match counts.last_mut() {
@@ -154,7 +158,7 @@ impl Store {
         Ok(counts)
     }
 
-    async fn experiment_rows(&self, id: Option<i64>) -> Result<Vec<Experiment>> {
+    async fn experiment_rows(&self, id: Option<ExperimentId>) -> Result<Vec<Experiment>> {
         let mut sql = Sql::new(self.dialect, "SELECT id, spec, created_at FROM experiments");
         if let Some(id) = id {
             sql.push(" WHERE id = ").bind(id);
@@ -166,7 +170,7 @@ impl Store {
             .await?
             .iter()
             .map(|row| {
-                let id: i64 = row.try_get("id")?;
+                let id = ExperimentId(row.try_get("id")?);
                 let spec: ExperimentSpec = json(&row.try_get::<String, _>("spec")?)?;
                 Ok(Experiment {
                     id,
@@ -190,7 +194,7 @@ impl Store {
     }
 
     /// One experiment.
-    pub async fn experiment(&self, id: i64) -> Result<Experiment> {
+    pub async fn experiment(&self, id: ExperimentId) -> Result<Experiment> {
         self.experiment_rows(Some(id))
             .await?
             .pop()
@@ -198,12 +202,12 @@ impl Store {
     }
 
     /// The jobs of an experiment, in order.
-    pub async fn jobs(&self, experiment: i64) -> Result<Vec<polab_api::Job>> {
+    pub async fn jobs(&self, experiment: ExperimentId) -> Result<Vec<polab_api::Job>> {
         self.experiment(experiment).await?;
         sqlx::query(&format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE experiment_id = $1 ORDER BY id"
         ))
-        .bind(experiment)
+        .bind(experiment.0)
         .fetch_all(&self.pool)
         .await?
         .iter()
@@ -212,9 +216,9 @@ impl Store {
     }
 
     /// One job.
-    pub async fn job(&self, id: i64) -> Result<polab_api::Job> {
+    pub async fn job(&self, id: JobId) -> Result<polab_api::Job> {
         let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
-            .bind(id)
+            .bind(id.0)
             .fetch_optional(&self.pool)
             .await?
             .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;

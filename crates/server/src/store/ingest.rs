@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use polab_api::Batch;
+use polab_api::{Batch, JobId};
 
 use super::sql::{Arg, insert_rows};
 use super::{Result, Store, StoreError};
@@ -13,7 +13,7 @@ const BLOCK: i64 = 16;
 
 impl Store {
     /// Stores a batch of metrics and events once; `false` when it had been stored before.
-    pub async fn ingest(&self, job: i64, batch: &Batch) -> Result<bool> {
+    pub async fn ingest(&self, job: JobId, batch: &Batch) -> Result<bool> {
         if let Some(p) = batch
             .points
             .iter()
@@ -41,7 +41,7 @@ impl Store {
         let fresh = sqlx::query(
             "INSERT INTO batches (execution_id, seq) VALUES ($1, $2) ON CONFLICT DO NOTHING",
         )
-        .bind(execution)
+        .bind(execution.0)
         .bind(batch.seq)
         .execute(&mut *tx)
         .await?
@@ -61,7 +61,7 @@ impl Store {
                 .iter()
                 .map(|p| {
                     vec![
-                        Arg::Int(execution),
+                        Arg::from(execution),
                         Arg::Text(p.name.clone()),
                         Arg::Int(p.idx),
                         Arg::Int(p.step),
@@ -91,7 +91,7 @@ impl Store {
                  total = excluded.total, lo = excluded.lo, hi = excluded.hi, idx = excluded.idx, \
                  step = excluded.step, wall_time = excluded.wall_time"
             ))
-            .bind(execution)
+            .bind(execution.0)
             .bind(name)
             .bind(first / BLOCK * BLOCK)
             .bind((last / BLOCK + 1) * BLOCK)
@@ -109,7 +109,7 @@ impl Store {
                 .enumerate()
                 .map(|(k, e)| {
                     vec![
-                        Arg::Int(execution),
+                        Arg::from(execution),
                         Arg::Int(batch.seq),
                         Arg::Int(k as i64),
                         Arg::Text(e.to_string()),

@@ -1,7 +1,10 @@
 //! Reads of executions: the filtered list, one execution's detail, its series and events, the
 //! metric names and setting values of a selection.
 
-use polab_api::{Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series, SeriesInfo};
+use polab_api::{
+    Execution, ExecutionDetail, ExecutionFilter, ExecutionId, ExperimentId, JobId, Page, RunEvent,
+    Series, SeriesInfo,
+};
 use serde_json::Value;
 use sqlx::Row;
 use sqlx::any::AnyRow;
@@ -14,9 +17,9 @@ const EXECUTION_COLUMNS: &str = "e.id, e.job_id, e.experiment_id, e.attempt, e.s
 
 fn execution(row: &AnyRow) -> Result<Execution> {
     Ok(Execution {
-        id: row.try_get("id")?,
-        job_id: row.try_get("job_id")?,
-        experiment_id: row.try_get("experiment_id")?,
+        id: ExecutionId(row.try_get("id")?),
+        job_id: JobId(row.try_get("job_id")?),
+        experiment_id: ExperimentId(row.try_get("experiment_id")?),
         attempt: row.try_get::<i64, _>("attempt")? as u32,
         state: parse(&row.try_get::<String, _>("state")?)?,
         worker: row.try_get("worker")?,
@@ -177,12 +180,12 @@ impl Store {
     }
 
     /// One execution with its configuration and the series it holds.
-    pub async fn execution(&self, id: i64) -> Result<ExecutionDetail> {
+    pub async fn execution(&self, id: ExecutionId) -> Result<ExecutionDetail> {
         let row = sqlx::query(&format!(
             "SELECT {EXECUTION_COLUMNS}, j.config FROM executions e JOIN jobs j ON j.id = e.job_id \
              WHERE e.id = $1"
         ))
-        .bind(id)
+        .bind(id.0)
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("no execution {id}")))?;
@@ -190,7 +193,7 @@ impl Store {
             "SELECT name, CAST(SUM(n) AS BIGINT) AS n FROM point_blocks WHERE execution_id = $1 \
              GROUP BY name ORDER BY name",
         )
-        .bind(id)
+        .bind(id.0)
         .fetch_all(&self.pool)
         .await?
         .iter()
@@ -209,12 +212,12 @@ impl Store {
     }
 
     /// One metric series of an execution, in order.
-    pub async fn series(&self, execution: i64, name: &str) -> Result<Series> {
+    pub async fn series(&self, execution: ExecutionId, name: &str) -> Result<Series> {
         let rows = sqlx::query(
             "SELECT idx, step, wall_time, value FROM points \
              WHERE execution_id = $1 AND name = $2 ORDER BY idx",
         )
-        .bind(execution)
+        .bind(execution.0)
         .bind(name)
         .fetch_all(&self.pool)
         .await?;
@@ -235,10 +238,10 @@ impl Store {
     }
 
     /// The run events of an execution, in order.
-    pub async fn events(&self, execution: i64) -> Result<Vec<RunEvent>> {
+    pub async fn events(&self, execution: ExecutionId) -> Result<Vec<RunEvent>> {
         self.execution(execution).await?;
         sqlx::query("SELECT seq, body FROM events WHERE execution_id = $1 ORDER BY seq, pos")
-            .bind(execution)
+            .bind(execution.0)
             .fetch_all(&self.pool)
             .await?
             .iter()

@@ -4,7 +4,10 @@
 
 use std::time::Duration;
 
-use polab_api::{Claim, ClaimRequest, ExecutionState, Experiment, Finish, JobState, Outcome};
+use polab_api::{
+    Claim, ClaimRequest, ExecutionId, ExecutionState, Experiment, ExperimentId, Finish, JobId,
+    JobState, Outcome,
+};
 use sqlx::Row;
 
 use super::{Result, Store, StoreError, json, millis, now_ms, parse};
@@ -20,14 +23,14 @@ pub struct Expired {
 
 impl Store {
     /// Cancels an experiment: queued jobs at once, running ones at their next heartbeat.
-    pub async fn cancel_experiment(&self, id: i64) -> Result<Experiment> {
+    pub async fn cancel_experiment(&self, id: ExperimentId) -> Result<Experiment> {
         self.experiment(id).await?;
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         sqlx::query(
             "UPDATE jobs SET state = $3, updated_at = $2 WHERE experiment_id = $1 AND state = $4",
         )
-        .bind(id)
+        .bind(id.0)
         .bind(now)
         .bind(JobState::Cancelled.as_str())
         .bind(JobState::Queued.as_str())
@@ -37,7 +40,7 @@ impl Store {
             "UPDATE jobs SET cancel_requested = 1, updated_at = $2 \
              WHERE experiment_id = $1 AND state = $3",
         )
-        .bind(id)
+        .bind(id.0)
         .bind(now)
         .bind(JobState::Running.as_str())
         .execute(&mut *tx)
@@ -161,15 +164,15 @@ impl Store {
         .try_get("id")?;
         tx.commit().await?;
         Ok(Some(Claim {
-            job_id,
+            job_id: JobId(job_id),
             attempt: attempt as u32,
-            execution_id,
+            execution_id: ExecutionId(execution_id),
             config: json(&row.try_get::<String, _>("config")?)?,
             lease_seconds: lease.as_secs_f64(),
         }))
     }
 
-    fn fenced(job: i64, attempt: u32) -> StoreError {
+    fn fenced(job: JobId, attempt: u32) -> StoreError {
         StoreError::Fenced(format!(
             "job {job} is not running under attempt {attempt}: the lease expired, the job \
              ended, or another attempt holds it"
@@ -177,14 +180,14 @@ impl Store {
     }
 
     /// Renews the lease of `attempt`; says whether the job was cancelled.
-    pub async fn heartbeat(&self, job: i64, attempt: u32, lease: Duration) -> Result<bool> {
+    pub async fn heartbeat(&self, job: JobId, attempt: u32, lease: Duration) -> Result<bool> {
         let now = now_ms();
         let row = sqlx::query(
             "UPDATE jobs SET lease_until = $3 \
              WHERE id = $1 AND attempt = $2 AND state = $5 AND lease_until >= $4 \
              RETURNING cancel_requested",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(i64::from(attempt))
         .bind(now + millis(lease))
         .bind(now)
@@ -198,14 +201,14 @@ impl Store {
     /// The execution of the attempt that holds a live lease on the job.
     pub(super) async fn leased_execution(
         conn: &mut sqlx::AnyConnection,
-        job: i64,
+        job: JobId,
         attempt: u32,
-    ) -> Result<i64> {
+    ) -> Result<ExecutionId> {
         sqlx::query(
             "SELECT e.id FROM jobs j JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
              WHERE j.id = $1 AND j.attempt = $2 AND j.state = $4 AND j.lease_until >= $3",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(i64::from(attempt))
         .bind(now_ms())
         .bind(JobState::Running.as_str())
@@ -213,11 +216,12 @@ impl Store {
         .await?
         .ok_or_else(|| Self::fenced(job, attempt))?
         .try_get("id")
+        .map(ExecutionId)
         .map_err(StoreError::from)
     }
 
     /// Ends an attempt.
-    pub async fn finish(&self, job: i64, finish: &Finish) -> Result<polab_api::Job> {
+    pub async fn finish(&self, job: JobId, finish: &Finish) -> Result<polab_api::Job> {
         let (job_state, execution_state) = match finish.outcome {
             Outcome::Succeeded => (JobState::Succeeded, ExecutionState::Succeeded),
             Outcome::Failed => (JobState::Failed, ExecutionState::Failed),
@@ -231,14 +235,14 @@ impl Store {
             "UPDATE jobs SET state = $2, error = $3, worker = NULL, lease_until = NULL, \
              updated_at = $4 WHERE id = $1",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(job_state.as_str())
         .bind(finish.error.clone())
         .bind(now)
         .execute(&mut *tx)
         .await?;
         sqlx::query("UPDATE executions SET state = $2, error = $3, ended_at = $4 WHERE id = $1")
-            .bind(execution)
+            .bind(execution.0)
             .bind(execution_state.as_str())
             .bind(finish.error.clone())
             .bind(now)

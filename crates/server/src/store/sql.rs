@@ -1,6 +1,7 @@
 //! SQL built piece by piece for either database: the dialects side by side, bound values,
 //! multi-row INSERTs.
 
+use polab_api::{ExecutionId, ExperimentId, JobId};
 use sqlx::Any;
 use sqlx::any::AnyArguments;
 use sqlx::query::Query;
@@ -71,6 +72,19 @@ impl From<i64> for Arg {
         Self::Int(v)
     }
 }
+/// Ids bind as the integers the store keeps them as.
+macro_rules! id_arg {
+    ($($id:ty),*) => {$(
+        impl From<$id> for Arg {
+            fn from(id: $id) -> Self {
+                Self::Int(id.0)
+            }
+        }
+    )*};
+}
+
+id_arg!(ExperimentId, JobId, ExecutionId);
+
 impl From<f64> for Arg {
     fn from(v: f64) -> Self {
         Self::Real(v)

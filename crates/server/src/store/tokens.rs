@@ -1,6 +1,6 @@
 //! API tokens: a secret made once and shown once, stored by its hash.
 
-use polab_api::{NewToken, Role};
+use polab_api::{NewToken, Role, Token, TokenId};
 use rand::RngCore;
 use sha2::{Digest, Sha256};
 use sqlx::Row;
@@ -27,13 +27,13 @@ pub async fn create_token(store: &Store, role: Role, name: &str) -> Result<NewTo
     Ok(NewToken {
         id,
         role,
-        token: secret,
+        token: Token::new(secret),
     })
 }
 
 impl Store {
     /// Stores a token by its hash.
-    pub async fn create_token(&self, hash: &str, role: Role, name: &str) -> Result<i64> {
+    pub async fn create_token(&self, hash: &str, role: Role, name: &str) -> Result<TokenId> {
         Ok(sqlx::query(
             "INSERT INTO tokens (hash, role, name, created_at) VALUES ($1, $2, $3, $4) RETURNING id",
         )
@@ -43,7 +43,8 @@ impl Store {
         .bind(now_ms())
         .fetch_one(&self.pool)
         .await?
-        .try_get("id")?)
+        .try_get("id")
+        .map(TokenId)?)
     }
 
     /// The role of the token with this hash, if there is one.
