@@ -121,7 +121,7 @@ impl Store {
             Dialect::Postgres => options.max_connections(16),
             // In WAL mode, NORMAL syncs at checkpoints rather than at every commit: a power
             // cut may lose the last commits but never corrupts the file (SQLite's docs), and
-            // ingest runs several times faster.
+            // ingest no longer waits on a sync per batch.
             Dialect::Sqlite => {
                 options
                     .max_connections(1)
