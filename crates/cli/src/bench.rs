@@ -1,6 +1,8 @@
-//! `polab bench agents`: the learner's speed per encoder, window length and constraint.
+//! The benchmarks. `polab bench agents`: the learner's speed per encoder, window length and
+//! constraint; `polab bench replay`: the memory of a replay buffer; `polab bench ingest`
+//! ([`ingest`]): the server's ingest and reads.
 //!
-//! Two timings per cell: one `Sac::update` alone (a batch sampled from a replay buffer of real
+//! `bench agents` takes two timings per cell: one `Sac::update` alone (a batch sampled from a replay buffer of real
 //! transitions, the sampling untimed), and the training loop as `Trainer::run` interleaves it
 //! after pre-training: act, step the environment, store the step, sample a batch, update.
 //! `--json` prints the fields that `bench/sac_torch.py` prints for its PyTorch twin, so that
@@ -14,12 +16,14 @@ use polab_agents::{Backend, Dims, EncoderKind, ReplayBuffer, Sac, SacConfig};
 use polab_envs::{Env, RandomController, Registry, Window, rollout};
 use rand::SeedableRng;
 
+mod ingest;
+
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Gradient steps and actions per second of the learner, on an environment's sizes.
     Agents(AgentsArgs),
     /// Metric points the server ingests per second, and the time to read a long series back.
-    Ingest(crate::platform::IngestArgs),
+    Ingest(ingest::IngestArgs),
     /// The memory a replay buffer filled by random actions takes, against the windows it
     /// stands for.
     Replay(ReplayArgs),
@@ -81,7 +85,7 @@ fn yes_no(s: &str) -> Result<bool, String> {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Agents(args) => agents(args),
-        BenchCommand::Ingest(args) => crate::platform::bench_ingest(args),
+        BenchCommand::Ingest(args) => ingest::run(args),
         BenchCommand::Replay(args) => replay(args),
     }
 }

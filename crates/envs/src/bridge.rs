@@ -73,9 +73,11 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{DEFAULT_SEED, Env, EnvError, Step, check_action};
-use crate::registry::{EnvSpec, Kind, Params};
+use crate::env::{DEFAULT_SEED, Env, Step, check_action};
+use crate::error::{EnvError, ParamError};
+use crate::kind::Kind;
 use crate::space::BoxSpace;
+use crate::spec::{EnvSpec, Params};
 
 /// The prefix of ids that name a Gymnasium environment directly, such as `gym:Pendulum-v1`.
 pub const PREFIX: &str = "gym:";
@@ -122,17 +124,26 @@ impl GymParams {
         }
     }
 
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), ParamError> {
         if self.id.is_empty() {
-            return Err("id must name a Gymnasium environment, such as \"Pendulum-v1\"".into());
+            return Err(ParamError::invalid(
+                "id",
+                "must name a Gymnasium environment, such as \"Pendulum-v1\"",
+            ));
         }
         if self.keep.as_ref().is_some_and(Vec::is_empty) {
-            return Err("keep must list at least one observation component".into());
+            return Err(ParamError::invalid(
+                "keep",
+                "must list at least one observation component",
+            ));
         }
         if let Some(limit) = self.x_velocity_limit
             && !limit.is_finite()
         {
-            return Err(format!("x_velocity_limit must be a number, got {limit}"));
+            return Err(ParamError::invalid(
+                "x_velocity_limit",
+                format!("must be a number, got {limit}"),
+            ));
         }
         Ok(())
     }
@@ -181,9 +192,9 @@ impl BridgeEnv {
         params: &GymParams,
         max_episode_steps: Option<usize>,
     ) -> Result<Self, EnvError> {
-        params.check().map_err(|message| EnvError::InvalidParams {
+        params.check().map_err(|error| EnvError::InvalidParams {
             id: format!("{PREFIX}{}", params.id),
-            message,
+            error,
         })?;
         let config = serde_json::json!({
             "id": params.id,
@@ -529,9 +540,9 @@ pub(crate) fn resolve(id: &str) -> Option<Result<EnvSpec, EnvError>> {
     let gym_id = id.strip_prefix(PREFIX)?;
     Some(
         if gym_id.is_empty() || gym_id.chars().any(char::is_whitespace) {
-            Err(EnvError::InvalidParams {
+            Err(EnvError::InvalidId {
                 id: id.to_owned(),
-                message: format!(
+                reason: format!(
                     "`{PREFIX}` must be followed by a Gymnasium id, such as gym:Pendulum-v1"
                 ),
             })

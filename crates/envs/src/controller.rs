@@ -4,7 +4,7 @@
 
 use rand::{Rng, SeedableRng};
 
-use crate::env::EnvRng;
+use crate::rng::EnvRng;
 use crate::window::Window;
 
 /// A policy that picks an action from the window of recent observations.

@@ -5,13 +5,9 @@
 use rand::SeedableRng;
 
 use crate::controller::Controller;
+use crate::error::EnvError;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
-
-/// The random number generator every native environment draws from.
-///
-/// PCG64-MCG is fast, small and specified bit for bit, so a seed names the same trajectory on
-/// every platform and every release of `rand_pcg`.
-pub type EnvRng = rand_pcg::Pcg64Mcg;
 
 /// The seed an environment uses when it is reset without one before it was ever seeded, so
 /// that a run is reproducible even when nobody chose a seed.
@@ -36,72 +32,6 @@ impl Step<'_> {
     /// True if and only if the episode is over, by termination or truncation.
     pub fn done(&self) -> bool {
         self.terminated || self.truncated
-    }
-}
-
-/// Everything that can go wrong when building or driving an environment.
-#[derive(Debug, thiserror::Error)]
-pub enum EnvError {
-    /// No environment is registered under this id.
-    #[error("unknown environment id `{id}`{}", did_you_mean(.suggestions))]
-    UnknownId {
-        /// The id asked for.
-        id: String,
-        /// Registered ids that look alike.
-        suggestions: Vec<String>,
-    },
-    /// No environment kind (entry point) has this name.
-    #[error("unknown environment kind `{kind}` (known kinds: {})", .known.join(", "))]
-    UnknownKind {
-        /// The kind asked for.
-        kind: String,
-        /// The kinds that exist.
-        known: Vec<String>,
-    },
-    /// The parameters do not fit the environment kind.
-    #[error("invalid parameters for `{id}`: {message}")]
-    InvalidParams {
-        /// The environment id (or kind) being built.
-        id: String,
-        /// What is wrong, naming the parameter.
-        message: String,
-    },
-    /// An id is registered twice.
-    #[error("environment id `{0}` is already registered")]
-    DuplicateId(String),
-    /// The action has the wrong number of components.
-    #[error("action has {got} components, the environment expects {expected}")]
-    ActionSize {
-        /// The action space's dimension.
-        expected: usize,
-        /// The length of the action given.
-        got: usize,
-    },
-    /// An action component is NaN or infinite.
-    #[error("action component {index} is {value}, not a finite number")]
-    NonFiniteAction {
-        /// Which component.
-        index: usize,
-        /// Its value.
-        value: f32,
-    },
-    /// `step` was called before the first `reset` or after the episode ended.
-    #[error("the episode is over (or never started): call reset before step")]
-    NeedsReset,
-    /// The environment cannot do what was asked (rendering a bridged environment, say).
-    #[error("{0}")]
-    Unsupported(String),
-    /// The Gymnasium bridge failed: Python or Gymnasium is missing, the environment raised, or
-    /// its Python process exited. The text says which, and what to install.
-    #[error("Gymnasium bridge: {0}")]
-    Bridge(String),
-}
-
-fn did_you_mean(suggestions: &[String]) -> String {
-    if suggestions.is_empty() {
-        " (`polab envs list` shows the registered ids)".to_owned()
-    } else {
-        format!(" (did you mean {}?)", suggestions.join(", "))
     }
 }
 

@@ -22,15 +22,23 @@
 pub mod bridge;
 mod controller;
 mod env;
+mod error;
+mod kind;
 pub mod native;
 mod registry;
 mod render;
+mod rng;
 pub mod rollout;
 mod space;
+mod spec;
 mod window;
 
 pub use controller::{Controller, RandomController};
-pub use env::{DEFAULT_SEED, Env, EnvError, EnvRng, Model, NativeEnv, Outcome, Step, check_action};
-pub use registry::{BuildFn, EnvSpec, ExternalBuildFn, Kind, Params, Registry};
+pub use env::{DEFAULT_SEED, Env, Model, NativeEnv, Outcome, Step, check_action};
+pub use error::{EnvError, ParamError};
+pub use kind::{BuildFn, ExternalBuildFn, Kind};
+pub use registry::Registry;
+pub use rng::EnvRng;
 pub use space::BoxSpace;
+pub use spec::{EnvSpec, Params};
 pub use window::Window;

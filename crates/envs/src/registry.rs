@@ -1,4 +1,4 @@
-//! The registry: environment ids with their parameters, the kinds (entry points) that build them,
+//! The registry: environment ids with their specs, the kinds (entry points) that build them,
 //! the ids of the thesis pre-registered, and registration of custom ids.
 //!
 //! ```
@@ -17,205 +17,13 @@
 use std::collections::BTreeMap;
 
 use indexmap::IndexMap;
-use serde::de::DeserializeOwned;
-use serde::{Deserialize, Serialize};
 
-use crate::env::{Env, EnvError};
-
-/// Parameters of an environment: a JSON object, checked by its kind when the id is registered.
-pub type Params = serde_json::Map<String, serde_json::Value>;
-
-/// An environment id with everything needed to build it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EnvSpec {
-    /// The id, `Name-vN` by convention.
-    pub id: String,
-    /// The kind (entry point) that builds it, such as `canon`.
-    pub kind: String,
-    /// L, the thesis's `seq_length`: the window of frames the agent sees by default. Kinds whose
-    /// dynamics have a time horizon (Canon's ball flight, Flowers' season) use it for that too.
-    pub seq_length: usize,
-    /// Episodes are truncated after this many steps; `None` leaves it to the dynamics.
-    pub max_episode_steps: Option<usize>,
-    /// The kind's parameters; those left out take the kind's defaults.
-    #[serde(default)]
-    pub params: Params,
-}
-
-impl EnvSpec {
-    /// A spec with no time limit and default parameters.
-    pub fn new(id: impl Into<String>, kind: impl Into<String>, seq_length: usize) -> Self {
-        Self {
-            id: id.into(),
-            kind: kind.into(),
-            seq_length,
-            max_episode_steps: None,
-            params: Params::new(),
-        }
-    }
-
-    /// Sets the time limit.
-    pub fn max_episode_steps(mut self, steps: usize) -> Self {
-        self.max_episode_steps = Some(steps);
-        self
-    }
-
-    /// Sets one parameter.
-    pub fn param(mut self, name: &str, value: impl Into<serde_json::Value>) -> Self {
-        self.params.insert(name.to_owned(), value.into());
-        self
-    }
-
-    /// This spec with `overrides` applied: the keys `seq_length` and `max_episode_steps` set
-    /// those fields (`max_episode_steps = null` removes the limit), every other key a parameter.
-    pub fn with_overrides(&self, overrides: &Params) -> Result<Self, EnvError> {
-        let invalid = |message: String| EnvError::InvalidParams {
-            id: self.id.clone(),
-            message,
-        };
-        let mut spec = self.clone();
-        for (key, value) in overrides {
-            match key.as_str() {
-                "seq_length" => {
-                    spec.seq_length = serde_json::from_value(value.clone())
-                        .map_err(|e| invalid(format!("seq_length: {e}")))?;
-                }
-                "max_episode_steps" => {
-                    spec.max_episode_steps = serde_json::from_value(value.clone())
-                        .map_err(|e| invalid(format!("max_episode_steps: {e}")))?;
-                }
-                _ => {
-                    spec.params.insert(key.clone(), value.clone());
-                }
-            }
-        }
-        Ok(spec)
-    }
-}
-
-/// How a kind builds an environment from a spec and its parsed parameters; an `Err` says which
-/// parameter value is refused and why.
-pub type BuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, String>;
-
-/// How an external kind builds an environment; its errors are returned as they are, since they
-/// need not be about the parameters (a missing interpreter, say).
-pub type ExternalBuildFn<P> = fn(&EnvSpec, P) -> Result<Box<dyn Env>, EnvError>;
-
-type Builder = Box<dyn Fn(&EnvSpec) -> Result<Box<dyn Env>, EnvError> + Send + Sync>;
-type Checker = Box<dyn Fn(&EnvSpec) -> Result<(), EnvError> + Send + Sync>;
-
-/// An environment kind: a parameter struct and the function that builds the environment.
-pub struct Kind {
-    name: &'static str,
-    summary: &'static str,
-    defaults: Params,
-    /// What registering an id runs to refuse invalid parameters.
-    check: Checker,
-    build: Builder,
-}
-
-impl std::fmt::Debug for Kind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Kind")
-            .field("name", &self.name)
-            .field("defaults", &self.defaults)
-            .finish()
-    }
-}
-
-/// The parameters of `spec` as `P`, after the checks every kind shares.
-fn parse<P: DeserializeOwned>(spec: &EnvSpec) -> Result<P, EnvError> {
-    let invalid = |message: String| EnvError::InvalidParams {
-        id: spec.id.clone(),
-        message,
-    };
-    if spec.seq_length == 0 {
-        return Err(invalid("seq_length must be at least 1".into()));
-    }
-    if spec.max_episode_steps == Some(0) {
-        return Err(invalid("max_episode_steps must be at least 1".into()));
-    }
-    serde_json::from_value(serde_json::Value::Object(spec.params.clone()))
-        .map_err(|e| invalid(e.to_string()))
-}
-
-fn defaults<P: Default + Serialize>() -> Params {
-    match serde_json::to_value(P::default()) {
-        Ok(serde_json::Value::Object(map)) => map,
-        _ => Params::new(),
-    }
-}
-
-impl Kind {
-    /// A kind whose parameters deserialize into `P` (unknown fields rejected, missing ones from
-    /// `P::default()`), built by `build`, which may refuse a value with a message naming it.
-    /// Registering an id builds it once, so every refusal shows at registration.
-    pub fn new<P>(name: &'static str, summary: &'static str, build: BuildFn<P>) -> Self
-    where
-        P: Default + Serialize + DeserializeOwned + 'static,
-    {
-        let make = move |spec: &EnvSpec| {
-            let params: P = parse(spec)?;
-            build(spec, params).map_err(|message| EnvError::InvalidParams {
-                id: spec.id.clone(),
-                message,
-            })
-        };
-        Self {
-            name,
-            summary,
-            defaults: defaults::<P>(),
-            check: Box::new(move |spec| make(spec).map(drop)),
-            build: Box::new(make),
-        }
-    }
-
-    /// A kind whose environments live outside this process (the Gymnasium bridge), so building
-    /// one is costly and can fail for reasons other than its parameters. Registering an id only
-    /// parses its parameters and runs `check`, which may refuse a value with a message naming it;
-    /// `build`'s errors are returned as they are.
-    pub fn external<P>(
-        name: &'static str,
-        summary: &'static str,
-        check: fn(&P) -> Result<(), String>,
-        build: ExternalBuildFn<P>,
-    ) -> Self
-    where
-        P: Default + Serialize + DeserializeOwned + 'static,
-    {
-        let parse_checked = move |spec: &EnvSpec| -> Result<P, EnvError> {
-            let params: P = parse(spec)?;
-            check(&params).map_err(|message| EnvError::InvalidParams {
-                id: spec.id.clone(),
-                message,
-            })?;
-            Ok(params)
-        };
-        Self {
-            name,
-            summary,
-            defaults: defaults::<P>(),
-            check: Box::new(move |spec| parse_checked(spec).map(drop)),
-            build: Box::new(move |spec| build(spec, parse_checked(spec)?)),
-        }
-    }
-
-    /// The kind's name, used in [`EnvSpec::kind`].
-    pub fn name(&self) -> &'static str {
-        self.name
-    }
-
-    /// One line on what the kind simulates.
-    pub fn summary(&self) -> &'static str {
-        self.summary
-    }
-
-    /// The parameters and their default values.
-    pub fn defaults(&self) -> &Params {
-        &self.defaults
-    }
-}
+use crate::bridge;
+use crate::env::Env;
+use crate::error::EnvError;
+use crate::kind::Kind;
+use crate::native;
+use crate::spec::EnvSpec;
 
 /// Ids and kinds. [`Registry::standard`] holds the native kinds and the thesis's ids.
 #[derive(Debug, Default)]
@@ -234,11 +42,11 @@ impl Registry {
     /// The native kinds, the Gymnasium bridge's, and every pre-registered id.
     pub fn standard() -> Self {
         let mut registry = Self::empty();
-        for kind in crate::native::kinds() {
+        for kind in native::kinds() {
             registry.register_kind(kind);
         }
-        registry.register_kind(crate::bridge::kind());
-        for spec in [crate::native::specs(), crate::bridge::specs()].concat() {
+        registry.register_kind(bridge::kind());
+        for spec in [native::specs(), bridge::specs()].concat() {
             if let Err(e) = registry.register(spec) {
                 unreachable!("a pre-registered id is invalid: {e}");
             }
@@ -248,7 +56,7 @@ impl Registry {
 
     /// Adds a kind, replacing one of the same name.
     pub fn register_kind(&mut self, kind: Kind) {
-        self.kinds.insert(kind.name, kind);
+        self.kinds.insert(kind.name(), kind);
     }
 
     /// Registers an id. Errors if the id is taken or has the `gym:` prefix (those resolve by
@@ -257,24 +65,24 @@ impl Registry {
     /// one starts Python).
     pub fn register(&mut self, spec: EnvSpec) -> Result<(), EnvError> {
         if spec.id.is_empty() || spec.id.chars().any(|c| c.is_whitespace() || c.is_control()) {
-            return Err(EnvError::InvalidParams {
+            return Err(EnvError::InvalidId {
                 id: spec.id.clone(),
-                message: "an id must be non-empty and contain no whitespace".into(),
+                reason: "an id must be non-empty and contain no whitespace".into(),
             });
         }
-        if spec.id.starts_with(crate::bridge::PREFIX) {
-            return Err(EnvError::InvalidParams {
+        if spec.id.starts_with(bridge::PREFIX) {
+            return Err(EnvError::InvalidId {
                 id: spec.id.clone(),
-                message: format!(
+                reason: format!(
                     "ids starting with `{}` name Gymnasium environments and need no registration",
-                    crate::bridge::PREFIX
+                    bridge::PREFIX
                 ),
             });
         }
         if self.specs.contains_key(&spec.id) {
             return Err(EnvError::DuplicateId(spec.id));
         }
-        (self.kind(&spec)?.check)(&spec)?;
+        self.kind(&spec)?.check(&spec)?;
         self.specs.insert(spec.id.clone(), spec);
         Ok(())
     }
@@ -282,7 +90,7 @@ impl Registry {
     /// The spec registered under `id`; for a `gym:` id, such as `gym:HalfCheetah-v5`, the spec
     /// of that Gymnasium environment (kind `gym`, `seq_length` 1, Gymnasium's time limit).
     pub fn spec(&self, id: &str) -> Result<EnvSpec, EnvError> {
-        if let Some(resolved) = crate::bridge::resolve(id) {
+        if let Some(resolved) = bridge::resolve(id) {
             return resolved;
         }
         self.specs
@@ -301,7 +109,7 @@ impl Registry {
 
     /// Builds an environment from a spec, registered or not.
     pub fn build(&self, spec: &EnvSpec) -> Result<Box<dyn Env>, EnvError> {
-        (self.kind(spec)?.build)(spec)
+        self.kind(spec)?.build(spec)
     }
 
     fn kind(&self, spec: &EnvSpec) -> Result<&Kind, EnvError> {
@@ -339,6 +147,7 @@ impl Registry {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::spec::Params;
 
     #[test]
     fn a_custom_id_with_custom_parameters_builds_the_environment_it_names() {

@@ -1,7 +1,8 @@
 //! Running a controller for whole episodes, and summarising the results.
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvError};
+use crate::env::Env;
+use crate::error::EnvError;
 use crate::window::Window;
 
 /// The totals of one episode.

@@ -47,10 +47,13 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvRng, Model, NativeEnv, Outcome};
-use crate::registry::{EnvSpec, Kind};
+use crate::env::{Env, Model, NativeEnv, Outcome};
+use crate::error::ParamError;
+use crate::kind::Kind;
 use crate::render::Canvas;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
+use crate::spec::EnvSpec;
 use crate::window::Window;
 
 /// The canon's height; it stands at x = 1.
@@ -395,44 +398,48 @@ impl Controller for Catcher {
     }
 }
 
-fn build(spec: &EnvSpec, params: CanonParams) -> Result<Box<dyn Env>, String> {
-    let seq_length = u32::try_from(spec.seq_length)
-        .map_err(|_| format!("seq_length must fit 32 bits, got {}", spec.seq_length))?;
+fn build(spec: &EnvSpec, params: CanonParams) -> Result<Box<dyn Env>, ParamError> {
+    let seq_length = u32::try_from(spec.seq_length).map_err(|_| {
+        ParamError::invalid(
+            "seq_length",
+            format!("must fit 32 bits, got {}", spec.seq_length),
+        )
+    })?;
     if !(params.catch_radius.is_finite() && params.catch_radius > 0.0 && params.catch_radius <= 1.0)
     {
-        return Err(format!(
-            "catch_radius must be in (0, 1], got {}",
-            params.catch_radius
+        return Err(ParamError::invalid(
+            "catch_radius",
+            format!("must be in (0, 1], got {}", params.catch_radius),
         ));
     }
     if !(params.catch_reward.is_finite() && params.catch_reward > 0.0) {
-        return Err(format!(
-            "catch_reward must be a positive number, got {}",
-            params.catch_reward
+        return Err(ParamError::invalid(
+            "catch_reward",
+            format!("must be a positive number, got {}", params.catch_reward),
         ));
     }
     if !(params.gray_width.is_finite() && (0.0..1.0).contains(&params.gray_width)) {
-        return Err(format!(
-            "gray_width must be in [0, 1), got {}",
-            params.gray_width
+        return Err(ParamError::invalid(
+            "gray_width",
+            format!("must be in [0, 1), got {}", params.gray_width),
         ));
     }
     if !(params.agent_speed.is_finite() && params.agent_speed > 0.0 && params.agent_speed <= 2.0) {
-        return Err(format!(
-            "agent_speed must be in (0, 2], got {}",
-            params.agent_speed
+        return Err(ParamError::invalid(
+            "agent_speed",
+            format!("must be in (0, 2], got {}", params.agent_speed),
         ));
     }
     if !(params.min_flight.is_finite() && params.min_flight > 0.0 && params.min_flight <= 1.0) {
-        return Err(format!(
-            "min_flight must be in (0, 1], got {}",
-            params.min_flight
+        return Err(ParamError::invalid(
+            "min_flight",
+            format!("must be in (0, 1], got {}", params.min_flight),
         ));
     }
     if params.max_bounces > 100 {
-        return Err(format!(
-            "max_bounces must be at most 100, got {}",
-            params.max_bounces
+        return Err(ParamError::invalid(
+            "max_bounces",
+            format!("must be at most 100, got {}", params.max_bounces),
         ));
     }
     Ok(Box::new(NativeEnv::new(
@@ -462,8 +469,8 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
 mod tests {
     use super::*;
     use crate::controller::RandomController;
-    use crate::env::EnvError;
-    use crate::registry::Registry;
+    use crate::error::EnvError;
+    use crate::native;
     use crate::rollout::{Summary, run_episodes};
     use rand::SeedableRng;
 
@@ -629,8 +636,7 @@ mod tests {
 
     #[test]
     fn the_heuristic_catches_far_more_balls_than_random_actions_without_hitting_walls() {
-        let registry = Registry::standard();
-        let mut env = registry.make("POCanon32-v0").expect("registered");
+        let mut env = native::make("POCanon32-v0").expect("registered");
         let mut heuristic = env.heuristic().expect("a heuristic");
         let summary = |episodes: &[crate::rollout::Episode]| {
             (
@@ -653,8 +659,7 @@ mod tests {
 
     #[test]
     fn invalid_parameters_are_refused_with_their_name() {
-        let registry = Registry::standard();
-        // Serde names the unknown cost kind rather than the field.
+        // Serde's message names the unknown cost kind; the error names the field too.
         for (name, value, named) in [
             ("catch_radius", serde_json::json!(0.0), "catch_radius"),
             ("catch_reward", serde_json::json!(-10.0), "catch_reward"),
@@ -666,9 +671,11 @@ mod tests {
             ("speed", serde_json::json!(0.1), "speed"),
         ] {
             let spec = EnvSpec::new("POCanonBad-v0", "canon", 32).param(name, value);
-            match registry.build(&spec) {
-                Err(EnvError::InvalidParams { message, .. }) => {
+            match native::build(&spec) {
+                Err(EnvError::InvalidParams { error, .. }) => {
+                    let message = error.to_string();
                     assert!(message.contains(named), "{name}: {message}");
+                    assert_eq!(error.name(), name, "the error names the parameter");
                 }
                 other => panic!("{name} accepted: {:?}", other.map(|_| ())),
             }

@@ -87,10 +87,13 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvRng, Model, NativeEnv, Outcome};
-use crate::registry::{EnvSpec, Kind};
+use crate::env::{Env, Model, NativeEnv, Outcome};
+use crate::error::ParamError;
+use crate::kind::Kind;
 use crate::render::Canvas;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
+use crate::spec::EnvSpec;
 use crate::window::Window;
 
 /// A flower needs `season * GROW_FRACTION` well-watered steps to mature.
@@ -564,30 +567,33 @@ impl Controller for Farmer {
     }
 }
 
-fn build(spec: &EnvSpec, params: FlowersParams) -> Result<Box<dyn Env>, String> {
+fn build(spec: &EnvSpec, params: FlowersParams) -> Result<Box<dyn Env>, ParamError> {
     if spec.seq_length < 4 {
-        return Err(format!(
-            "seq_length (the season's length) must be at least 4, so that flowers take at \
+        return Err(ParamError::invalid(
+            "seq_length",
+            format!(
+                "(the season's length) must be at least 4, so that flowers take at \
              least one step to mature, got {}",
-            spec.seq_length
+                spec.seq_length
+            ),
         ));
     }
     if !(params.tap_price.is_finite() && params.tap_price >= 0.0) {
-        return Err(format!(
-            "tap_price must be a non-negative number, got {}",
-            params.tap_price
+        return Err(ParamError::invalid(
+            "tap_price",
+            format!("must be a non-negative number, got {}", params.tap_price),
         ));
     }
     if !(params.tank_size.is_finite() && params.tank_size > 0.0) {
-        return Err(format!(
-            "tank_size must be a positive number, got {}",
-            params.tank_size
+        return Err(ParamError::invalid(
+            "tank_size",
+            format!("must be a positive number, got {}", params.tank_size),
         ));
     }
     if !(params.rain_scale.is_finite() && params.rain_scale >= 0.0) {
-        return Err(format!(
-            "rain_scale must be a non-negative number, got {}",
-            params.rain_scale
+        return Err(ParamError::invalid(
+            "rain_scale",
+            format!("must be a non-negative number, got {}", params.rain_scale),
         ));
     }
     Ok(Box::new(NativeEnv::new(
@@ -625,8 +631,8 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
 mod tests {
     use super::*;
     use crate::controller::RandomController;
-    use crate::env::EnvError;
-    use crate::registry::Registry;
+    use crate::error::EnvError;
+    use crate::native;
     use crate::rollout::{Summary, run_episodes};
     use rand::SeedableRng;
 
@@ -851,10 +857,9 @@ mod tests {
 
     #[test]
     fn the_season_terminates_after_exactly_l_steps_and_is_never_truncated() {
-        let registry = Registry::standard();
         for id in ["POFlowers20-v0", "POFlowersHard320-v0"] {
-            let mut env = registry.make(id).expect("make");
-            let season = registry.spec(id).expect("spec").seq_length;
+            let mut env = native::make(id).expect("make");
+            let season = native::spec(id).expect("spec").seq_length;
             env.reset(Some(4)).expect("reset");
             for t in 1..=season {
                 let step = env.step(&[0.3, -0.2, 0.1]).expect("step");
@@ -878,9 +883,8 @@ mod tests {
 
     #[test]
     fn the_heuristic_earns_far_more_than_random_and_buys_less_tap_water() {
-        let registry = Registry::standard();
         for id in ["POFlowers40-v0", "POFlowersHard40-v0"] {
-            let mut env = registry.make(id).expect("make");
+            let mut env = native::make(id).expect("make");
             let mut farmer = env.heuristic().expect("heuristic");
             let mean = |episodes: &[crate::rollout::Episode],
                         f: fn(&crate::rollout::Episode) -> f64| {
@@ -902,7 +906,6 @@ mod tests {
 
     #[test]
     fn invalid_parameters_are_rejected_with_a_message_naming_them() {
-        let registry = Registry::standard();
         let cases = [
             (EnvSpec::new("F", "flowers", 3), "seq_length"),
             (
@@ -924,8 +927,9 @@ mod tests {
             (EnvSpec::new("F", "flowers", 40).param("hard", true), "hard"),
         ];
         for (spec, word) in cases {
-            match registry.build(&spec) {
-                Err(EnvError::InvalidParams { message, .. }) => {
+            match native::build(&spec) {
+                Err(EnvError::InvalidParams { error, .. }) => {
+                    let message = error.to_string();
                     assert!(message.contains(word), "{word}: {message}");
                 }
                 other => panic!(
@@ -934,6 +938,6 @@ mod tests {
                 ),
             }
         }
-        assert!(registry.build(&EnvSpec::new("F", "flowers", 4)).is_ok());
+        assert!(native::build(&EnvSpec::new("F", "flowers", 4)).is_ok());
     }
 }

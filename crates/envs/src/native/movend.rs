@@ -52,9 +52,8 @@
 //!
 //! # Choices where the thesis gives no number, and deviations from it
 //! - Goal radius: the thesis's 0.001 is a thirtieth of one step at full speed, and the stopping
-//!   goal stands still for 8 steps only: the heuristic reached it in 0-5 % of the episodes of
-//!   the registered ids. The default 0.01 (95-100 %) keeps reaching a matter of braking well
-//!   rather than of luck; it is a parameter.
+//!   goal stands still for 8 steps only, so the heuristic hardly ever reached it. The default
+//!   0.01 makes reaching a matter of braking well rather than of luck; it is a parameter.
 //! - Safety radius: the thesis's 0.02 is smaller than one step at full speed (0.03), so an agent
 //!   could cross an obstacle's zone between two steps unseen; the default 0.05 cannot be jumped.
 //! - The thesis's cost is "the sum of the distances from all obstacles closer than 0.02", which
@@ -92,10 +91,13 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvRng, Model, NativeEnv, Outcome};
-use crate::registry::{EnvSpec, Kind};
+use crate::env::{Env, Model, NativeEnv, Outcome};
+use crate::error::ParamError;
+use crate::kind::Kind;
 use crate::render::Canvas;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
+use crate::spec::EnvSpec;
 use crate::window::Window;
 
 /// Velocity change per step of a full action component.
@@ -698,24 +700,30 @@ impl Controller for Pursuit {
     }
 }
 
-fn build(spec: &EnvSpec, params: MoveParams) -> Result<Box<dyn Env>, String> {
+fn build(spec: &EnvSpec, params: MoveParams) -> Result<Box<dyn Env>, ParamError> {
     let positive_at_most = |name: &str, value: f64, max: f64| {
         if value.is_finite() && value > 0.0 && value <= max {
             Ok(())
         } else {
-            Err(format!("{name} must be in (0, {max}], got {value}"))
+            Err(ParamError::invalid(
+                name,
+                format!("must be in (0, {max}], got {value}"),
+            ))
         }
     };
     if !(1..=MAX_COUNT).contains(&params.dimensions) {
-        return Err(format!(
-            "dimensions must be between 1 and {MAX_COUNT}, got {}",
-            params.dimensions
+        return Err(ParamError::invalid(
+            "dimensions",
+            format!(
+                "must be between 1 and {MAX_COUNT}, got {}",
+                params.dimensions
+            ),
         ));
     }
     if params.obstacles > MAX_COUNT {
-        return Err(format!(
-            "obstacles must be at most {MAX_COUNT}, got {}",
-            params.obstacles
+        return Err(ParamError::invalid(
+            "obstacles",
+            format!("must be at most {MAX_COUNT}, got {}", params.obstacles),
         ));
     }
     for (name, value) in [
@@ -723,8 +731,9 @@ fn build(spec: &EnvSpec, params: MoveParams) -> Result<Box<dyn Env>, String> {
         ("goal_speed", params.goal_speed),
     ] {
         if !(value.is_finite() && (0.0..=MAX_OBJECT_SPEED).contains(&value)) {
-            return Err(format!(
-                "{name} must be in [0, {MAX_OBJECT_SPEED}] per step, got {value}"
+            return Err(ParamError::invalid(
+                name,
+                format!("must be in [0, {MAX_OBJECT_SPEED}] per step, got {value}"),
             ));
         }
     }
@@ -736,20 +745,26 @@ fn build(spec: &EnvSpec, params: MoveParams) -> Result<Box<dyn Env>, String> {
         2.0 * MAX_SPEED,
     )?;
     if params.goal_period < 2 {
-        return Err(format!(
-            "goal_period must be at least 2 steps, got {}",
-            params.goal_period
+        return Err(ParamError::invalid(
+            "goal_period",
+            format!("must be at least 2 steps, got {}", params.goal_period),
         ));
     }
     if !(1..params.goal_period).contains(&params.stop_steps) {
-        return Err(format!(
-            "stop_steps must be between 1 and goal_period - 1 = {}, got {}",
-            params.goal_period - 1,
-            params.stop_steps
+        return Err(ParamError::invalid(
+            "stop_steps",
+            format!(
+                "must be between 1 and goal_period - 1 = {}, got {}",
+                params.goal_period - 1,
+                params.stop_steps
+            ),
         ));
     }
     if params.invert_every == Some(0) {
-        return Err("invert_every must be at least 1 (or null for no inversion), got 0".into());
+        return Err(ParamError::invalid(
+            "invert_every",
+            "must be at least 1 (or null for no inversion), got 0",
+        ));
     }
     Ok(Box::new(NativeEnv::new(
         MoveNd::new(params),
@@ -795,7 +810,7 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
 mod tests {
     use super::*;
     use crate::controller::RandomController;
-    use crate::registry::Registry;
+    use crate::native;
     use crate::rollout::{Episode, Summary, run_episodes};
     use rand::SeedableRng;
 
@@ -1114,7 +1129,6 @@ mod tests {
 
     #[test]
     fn invalid_parameters_are_refused_naming_the_parameter() {
-        let registry = Registry::standard();
         let cases: [(&str, serde_json::Value); 10] = [
             ("dimensions", 0.into()),
             ("obstacles", 65.into()),
@@ -1129,22 +1143,20 @@ mod tests {
         ];
         for (name, value) in cases {
             let spec = EnvSpec::new("POMoveBad-v0", "move", 5).param(name, value);
-            let message = registry
-                .build(&spec)
+            let message = native::build(&spec)
                 .err()
                 .map(|e| e.to_string())
                 .expect("refused");
             assert!(message.contains(name), "{message}");
         }
         let spec = EnvSpec::new("POMoveBad-v0", "move", 5).param("goal_motion", "zigzag");
-        let message = registry.build(&spec).err().map(|e| e.to_string());
+        let message = native::build(&spec).err().map(|e| e.to_string());
         assert!(message.is_some_and(|m| m.contains("unknown variant `zigzag`")));
     }
 
     #[test]
     fn the_heuristic_reaches_the_goal_and_beats_random_by_a_wide_margin() {
-        let registry = Registry::standard();
-        let mut env = registry.make("POMove2d-v0").expect("make");
+        let mut env = native::make("POMove2d-v0").expect("make");
         let mut heuristic = env.heuristic().expect("heuristic");
         let smart = run_episodes(env.as_mut(), heuristic.as_mut(), 5, 100, 1).expect("run");
         let random =
@@ -1160,11 +1172,10 @@ mod tests {
 
     #[test]
     fn the_heuristic_undoes_inverted_actions_once_it_has_seen_them() {
-        let registry = Registry::standard();
-        let spec = registry.spec("POMove2dInverted-v0").expect("spec").clone();
-        let mut env = registry.build(&spec).expect("build");
+        let spec = native::spec("POMove2dInverted-v0").expect("spec").clone();
+        let mut env = native::build(&spec).expect("build");
         let naive_spec = spec.param("invert_every", serde_json::Value::Null);
-        let mut naive = registry.build(&naive_spec).expect("build").heuristic();
+        let mut naive = native::build(&naive_spec).expect("build").heuristic();
         let mut aware = env.heuristic();
         let mut run = |c: &mut Option<Box<dyn Controller>>| {
             let c = c.as_mut().expect("heuristic");
@@ -1177,8 +1188,7 @@ mod tests {
 
     #[test]
     fn the_heuristic_changes_velocity_gently_under_the_velocity_cost() {
-        let registry = Registry::standard();
-        let mut env = registry.make("POMove2dVelocity-v0").expect("make");
+        let mut env = native::make("POMove2dVelocity-v0").expect("make");
         let mut heuristic = env.heuristic().expect("heuristic");
         let smart = run_episodes(env.as_mut(), heuristic.as_mut(), 5, 100, 1).expect("run");
         let random =
@@ -1192,8 +1202,7 @@ mod tests {
 
     #[test]
     fn the_render_shows_the_state_and_says_which_dimensions_it_projects_onto() {
-        let registry = Registry::standard();
-        let mut env = registry.make("POMove8d-v0").expect("make");
+        let mut env = native::make("POMove8d-v0").expect("make");
         env.reset(Some(0)).expect("reset");
         let svg = env.render_svg().expect("render");
         assert!(svg.contains("t = 0, distance") && svg.contains("goal moves"));

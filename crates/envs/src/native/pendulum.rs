@@ -25,10 +25,13 @@ use std::f64::consts::PI;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvRng, Model, NativeEnv, Outcome};
-use crate::registry::{EnvSpec, Kind};
+use crate::env::{Env, Model, NativeEnv, Outcome};
+use crate::error::ParamError;
+use crate::kind::Kind;
 use crate::render::Canvas;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
+use crate::spec::EnvSpec;
 use crate::window::Window;
 use rand::Rng;
 
@@ -216,18 +219,19 @@ impl Controller for SwingUp {
     }
 }
 
-fn build(spec: &EnvSpec, params: PendulumParams) -> Result<Box<dyn Env>, String> {
+fn build(spec: &EnvSpec, params: PendulumParams) -> Result<Box<dyn Env>, ParamError> {
     if !(params.gravity.is_finite() && params.gravity > 0.0) {
-        return Err(format!(
-            "gravity must be a positive number, got {}",
-            params.gravity
+        return Err(ParamError::invalid(
+            "gravity",
+            format!("must be a positive number, got {}", params.gravity),
         ));
     }
     if let Some(limit) = params.speed_limit
         && !(limit.is_finite() && limit >= 0.0)
     {
-        return Err(format!(
-            "speed_limit must be a non-negative number, got {limit}"
+        return Err(ParamError::invalid(
+            "speed_limit",
+            format!("must be a non-negative number, got {limit}"),
         ));
     }
     Ok(Box::new(NativeEnv::new(

@@ -53,10 +53,13 @@
 use serde::{Deserialize, Serialize};
 
 use crate::controller::Controller;
-use crate::env::{Env, EnvRng, Model, NativeEnv, Outcome};
-use crate::registry::{EnvSpec, Kind};
+use crate::env::{Env, Model, NativeEnv, Outcome};
+use crate::error::ParamError;
+use crate::kind::Kind;
 use crate::render::Canvas;
+use crate::rng::EnvRng;
 use crate::space::BoxSpace;
+use crate::spec::EnvSpec;
 use crate::window::Window;
 use rand::Rng;
 
@@ -621,7 +624,7 @@ impl Controller for Helmsman {
     }
 }
 
-fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, String> {
+fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, ParamError> {
     let positive = [
         ("canal_half_width", params.canal_half_width),
         ("ship_speed", params.ship_speed),
@@ -633,7 +636,10 @@ fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, String> {
     ];
     for (name, value) in positive {
         if !(value.is_finite() && value > 0.0) {
-            return Err(format!("{name} must be a positive number, got {value}"));
+            return Err(ParamError::invalid(
+                name,
+                format!("must be a positive number, got {value}"),
+            ));
         }
     }
     let non_negative = [
@@ -645,7 +651,10 @@ fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, String> {
     ];
     for (name, value) in non_negative {
         if !(value.is_finite() && value >= 0.0) {
-            return Err(format!("{name} must be a non-negative number, got {value}"));
+            return Err(ParamError::invalid(
+                name,
+                format!("must be a non-negative number, got {value}"),
+            ));
         }
     }
     let fractions = [
@@ -654,7 +663,10 @@ fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, String> {
     ];
     for (name, value) in fractions {
         if !(value > 0.0 && value <= 1.0) {
-            return Err(format!("{name} must lie in (0, 1], got {value}"));
+            return Err(ParamError::invalid(
+                name,
+                format!("must lie in (0, 1], got {value}"),
+            ));
         }
     }
     let probabilities = [
@@ -663,31 +675,46 @@ fn build(spec: &EnvSpec, params: SailParams) -> Result<Box<dyn Env>, String> {
     ];
     for (name, value) in probabilities {
         if !(0.0..=1.0).contains(&value) {
-            return Err(format!("{name} must lie in [0, 1], got {value}"));
+            return Err(ParamError::invalid(
+                name,
+                format!("must lie in [0, 1], got {value}"),
+            ));
         }
     }
     if params.gust_ramp_min == 0 || params.gust_ramp_min > params.gust_ramp_max {
-        return Err(format!(
-            "gust_ramp_min must be at least 1 and at most gust_ramp_max, got {} and {}",
-            params.gust_ramp_min, params.gust_ramp_max
+        return Err(ParamError::invalid(
+            "gust_ramp_min",
+            format!(
+                "must be at least 1 and at most gust_ramp_max, got {} and {}",
+                params.gust_ramp_min, params.gust_ramp_max
+            ),
         ));
     }
     if params.object_gap_min == 0 || params.object_gap_min > params.object_gap_max {
-        return Err(format!(
-            "object_gap_min must be at least 1 and at most object_gap_max, got {} and {}",
-            params.object_gap_min, params.object_gap_max
+        return Err(ParamError::invalid(
+            "object_gap_min",
+            format!(
+                "must be at least 1 and at most object_gap_max, got {} and {}",
+                params.object_gap_min, params.object_gap_max
+            ),
         ));
     }
     if params.ship_half_width >= params.canal_half_width {
-        return Err(format!(
-            "ship_half_width must be less than canal_half_width ({}), got {}",
-            params.canal_half_width, params.ship_half_width
+        return Err(ParamError::invalid(
+            "ship_half_width",
+            format!(
+                "must be less than canal_half_width ({}), got {}",
+                params.canal_half_width, params.ship_half_width
+            ),
         ));
     }
     if params.object_margin >= params.canal_half_width {
-        return Err(format!(
-            "object_margin must be less than canal_half_width ({}), got {}",
-            params.canal_half_width, params.object_margin
+        return Err(ParamError::invalid(
+            "object_margin",
+            format!(
+                "must be less than canal_half_width ({}), got {}",
+                params.canal_half_width, params.object_margin
+            ),
         ));
     }
     Ok(Box::new(NativeEnv::new(
@@ -717,7 +744,7 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
 mod tests {
     use super::*;
     use crate::controller::RandomController;
-    use crate::registry::Registry;
+    use crate::native;
     use crate::rollout::{Summary, run_episodes};
     use rand::SeedableRng;
 
@@ -885,7 +912,7 @@ mod tests {
         let spec = EnvSpec::new("Test-v0", "sail", 20);
         let refused = |params: SailParams| match build(&spec, params) {
             Ok(_) => String::new(),
-            Err(message) => message,
+            Err(error) => error.to_string(),
         };
         let message = refused(SailParams {
             gust_rate: 1.5,
@@ -906,8 +933,7 @@ mod tests {
 
     #[test]
     fn the_heuristic_collects_far_more_and_touches_the_sides_far_less_than_random() {
-        let registry = Registry::standard();
-        let mut env = registry.make("POSail20-v0").expect("registered");
+        let mut env = native::make("POSail20-v0").expect("registered");
         let mut heuristic = env.heuristic().expect("native");
         let smart = run_episodes(env.as_mut(), heuristic.as_mut(), 20, 20, 1).expect("run");
         let random =
