@@ -175,3 +175,81 @@ impl Kind {
         (self.build)(spec, &self.defaults)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A parameter struct without `#[serde(default)]`: the kind's defaults fill it in.
+    #[derive(Debug, PartialEq, Serialize, serde::Deserialize)]
+    struct Sizes {
+        width: f64,
+        depth: usize,
+    }
+
+    impl Default for Sizes {
+        fn default() -> Self {
+            Self {
+                width: 1.5,
+                depth: 3,
+            }
+        }
+    }
+
+    fn parsed(params: serde_json::Value) -> Result<Sizes, EnvError> {
+        let serde_json::Value::Object(params) = params else {
+            panic!("parameters are an object");
+        };
+        let spec = EnvSpec {
+            params,
+            ..EnvSpec::new("Sizes-v0", "sizes", 1)
+        };
+        parse(&spec, &defaults::<Sizes>())
+    }
+
+    fn refused(params: serde_json::Value) -> ParamError {
+        match parsed(params) {
+            Err(EnvError::InvalidParams { id, error }) => {
+                assert_eq!(id, "Sizes-v0");
+                error
+            }
+            other => panic!("expected InvalidParams, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn parameters_left_out_take_the_kinds_defaults() {
+        let sizes = parsed(serde_json::json!({"depth": 7})).expect("valid");
+        assert_eq!(
+            sizes,
+            Sizes {
+                width: 1.5,
+                depth: 7
+            }
+        );
+    }
+
+    #[test]
+    fn an_unknown_parameter_is_refused_with_the_kinds_parameters() {
+        assert_eq!(
+            refused(serde_json::json!({"depth": 7, "widht": 2.0})),
+            ParamError::Unknown {
+                name: "widht".into(),
+                known: vec!["depth".into(), "width".into()],
+            }
+        );
+    }
+
+    #[test]
+    fn a_value_of_the_wrong_type_is_refused_naming_its_parameter() {
+        let error = refused(serde_json::json!({"width": 2.0, "depth": -1}));
+        assert!(
+            matches!(&error, ParamError::Type { name, .. } if name == "depth"),
+            "{error:?}"
+        );
+        assert!(
+            error.to_string().starts_with("depth: invalid value"),
+            "{error}"
+        );
+    }
+}

@@ -194,6 +194,22 @@ mod tests {
     }
 
     #[test]
+    fn ids_with_whitespace_or_the_gym_prefix_are_invalid_ids() {
+        let mut registry = Registry::standard();
+        for id in ["has space", "", "gym:Mine-v0"] {
+            let refused = registry.register(EnvSpec::new(id, "pendulum", 1));
+            assert!(
+                matches!(&refused, Err(EnvError::InvalidId { id: named, .. }) if named == id),
+                "{refused:?}"
+            );
+        }
+        assert!(matches!(
+            registry.spec("gym:"),
+            Err(EnvError::InvalidId { .. })
+        ));
+    }
+
+    #[test]
     fn overrides_set_the_window_the_limit_and_parameters() {
         let registry = Registry::standard();
         let base = registry.spec("Pendulum-v1").expect("registered");
