@@ -40,11 +40,27 @@ struct Timing {
     min: f64,
 }
 
-/// Times [`READS`] runs of `request` (the time to its answer only), refusing an answer that
-/// `check` refuses.
+impl Timing {
+    /// `DATABASE: WHAT over HTTP in M ms (median of 5; min N ms)`, the minimum only `with_min`.
+    fn print(&self, database: &str, what: &str, with_min: bool) {
+        let min = if with_min {
+            format!("; min {:.1} ms", self.min)
+        } else {
+            String::new()
+        };
+        println!(
+            "{database}: {what} over HTTP in {:.1} ms (median of {READS}{min})",
+            self.median
+        );
+    }
+}
+
+/// Times [`READS`] runs of `request` (the time to its answer only); an answer that `complete`
+/// refuses is the error `short`.
 async fn time_reads<T, E, F>(
     mut request: impl FnMut() -> F,
-    check: impl Fn(&T) -> anyhow::Result<()>,
+    complete: impl Fn(&T) -> bool,
+    short: &str,
 ) -> anyhow::Result<Timing>
 where
     F: Future<Output = Result<T, E>>,
@@ -55,7 +71,7 @@ where
         let started = Instant::now();
         let answer = request().await?;
         times.push(started.elapsed().as_secs_f64() * 1e3);
-        check(&answer)?;
+        anyhow::ensure!(complete(&answer), "{short}");
     }
     times.sort_by(f64::total_cmp);
     Ok(Timing {
@@ -147,18 +163,13 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
             args.batch,
             total as f64 / seconds
         );
-        let series = time_reads(
+        time_reads(
             || worker.series(claims[0].execution_id, "bench/value"),
-            |series| {
-                anyhow::ensure!(series.value.len() == args.points, "the series came back short");
-                Ok(())
-            },
+            |series| series.value.len() == args.points,
+            "the series came back short",
         )
-        .await?;
-        println!(
-            "{database}: the full series of {} points read back over HTTP in {:.1} ms (median of {READS}; min {:.1} ms)",
-            args.points, series.median, series.min
-        );
+        .await?
+        .print(database, &format!("the full series of {} points read back", args.points), true);
         // What a chart asks: every execution's series, seeds collapsed, bucketed in the store.
         let chart = polab_api::Aggregation {
             metric: "bench/value".into(),
@@ -166,38 +177,29 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
             group_by: None,
             buckets: Some(500),
         };
-        let aggregate = time_reads(
-            || worker.aggregate(&ExecutionFilter::default(), &chart),
-            |groups| {
-                anyhow::ensure!(
-                    groups.len() == 1 && groups[0].count[0] == args.workers as u64,
-                    "a short aggregate"
-                );
-                Ok(())
-            },
-        )
-        .await?;
-        println!(
-            "{database}: {} executions x {} points aggregated into 500 buckets over HTTP in {:.1} ms (median of {READS})",
-            args.workers, args.points, aggregate.median
+        let aggregated = format!(
+            "{} executions x {} points aggregated into 500 buckets",
+            args.workers, args.points
         );
+        time_reads(
+            || worker.aggregate(&ExecutionFilter::default(), &chart),
+            |groups| groups.len() == 1 && groups[0].count[0] == args.workers as u64,
+            "a short aggregate",
+        )
+        .await?
+        .print(database, &aggregated, false);
         // What the web page shows: the same, drawn as an SVG chart by the server.
         let svg = polab_api::Chart {
             aggregation: chart,
             style: polab_api::ChartStyle::default(),
         };
-        let drawn = time_reads(
+        time_reads(
             || worker.chart(&ExecutionFilter::default(), &svg, polab_api::Format::Svg),
-            |drawn| {
-                anyhow::ensure!(drawn.starts_with("<svg"), "not an SVG");
-                Ok(())
-            },
+            |drawn| drawn.starts_with("<svg"),
+            "not an SVG",
         )
-        .await?;
-        println!(
-            "{database}: the SVG chart of it over HTTP in {:.1} ms (median of {READS}; min {:.1} ms)",
-            drawn.median, drawn.min
-        );
+        .await?
+        .print(database, "the SVG chart of it", true);
         Ok(())
     })
 }
