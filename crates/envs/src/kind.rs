@@ -65,7 +65,7 @@ fn parse<P: DeserializeOwned>(spec: &EnvSpec, defaults: &Params) -> Result<P, En
     {
         return Err(invalid(ParamError::Unknown {
             name: name.clone(),
-            known: defaults.keys().cloned().collect(),
+            known: field_names::<P>().unwrap_or_else(|| defaults.keys().cloned().collect()),
         }));
     }
     let over_defaults = |params: &Params| {
@@ -85,6 +85,44 @@ fn parse<P: DeserializeOwned>(spec: &EnvSpec, defaults: &Params) -> Result<P, En
             message: error.to_string(),
         })
     })
+}
+
+/// `P`'s fields in the order it declares them, as its derived `Deserialize` tells serde; `None`
+/// where it does not (a map, say). So an unknown parameter's message lists them as serde did.
+fn field_names<P: DeserializeOwned>() -> Option<Vec<String>> {
+    let mut names = None;
+    // The deserializer fails by design once it has the names.
+    let _ = P::deserialize(FieldNames(&mut names));
+    names.map(|names| names.iter().map(|n| n.to_string()).collect())
+}
+
+/// A deserializer that records the field names a struct asks for, and gives it nothing.
+struct FieldNames<'a>(&'a mut Option<&'static [&'static str]>);
+
+impl<'de> serde::Deserializer<'de> for FieldNames<'_> {
+    type Error = serde::de::value::Error;
+
+    fn deserialize_any<V: serde::de::Visitor<'de>>(self, _: V) -> Result<V::Value, Self::Error> {
+        Err(serde::de::Error::custom("not a struct"))
+    }
+
+    fn deserialize_struct<V: serde::de::Visitor<'de>>(
+        self,
+        _name: &'static str,
+        fields: &'static [&'static str],
+        _visitor: V,
+    ) -> Result<V::Value, Self::Error> {
+        *self.0 = Some(fields);
+        Err(serde::de::Error::custom(
+            "only the field names were asked for",
+        ))
+    }
+
+    serde::forward_to_deserialize_any! {
+        bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes byte_buf
+        option unit unit_struct newtype_struct seq tuple tuple_struct map enum identifier
+        ignored_any
+    }
 }
 
 fn defaults<P: Default + Serialize>() -> Params {
@@ -182,6 +220,7 @@ mod tests {
 
     /// A parameter struct without `#[serde(default)]`: the kind's defaults fill it in.
     #[derive(Debug, PartialEq, Serialize, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
     struct Sizes {
         width: f64,
         depth: usize,
@@ -230,14 +269,21 @@ mod tests {
     }
 
     #[test]
-    fn an_unknown_parameter_is_refused_with_the_kinds_parameters() {
+    fn an_unknown_parameter_is_refused_with_the_kinds_parameters_in_declaration_order() {
         assert_eq!(
             refused(serde_json::json!({"depth": 7, "widht": 2.0})),
             ParamError::Unknown {
                 name: "widht".into(),
-                known: vec!["depth".into(), "width".into()],
+                known: vec!["width".into(), "depth".into()],
             }
         );
+    }
+
+    #[test]
+    fn an_unknown_parameter_reads_as_serde_refuses_it() {
+        let typo = serde_json::json!({"width": 2.0, "depth": 1, "widht": 2.0});
+        let serde_says = serde_json::from_value::<Sizes>(typo.clone()).expect_err("unknown field");
+        assert_eq!(refused(typo).to_string(), serde_says.to_string());
     }
 
     #[test]
