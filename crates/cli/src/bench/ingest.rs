@@ -171,6 +171,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
         .await?
         .print(database, &format!("the full series of {} points read back", args.points), true);
         // What a chart asks: every execution's series, seeds collapsed, bucketed in the store.
+        let every_execution = ExecutionFilter::default();
         let chart = polab_api::Aggregation {
             metric: "bench/value".into(),
             x: polab_api::XAxis::Step,
@@ -182,7 +183,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
             args.workers, args.points
         );
         time_reads(
-            || worker.aggregate(&ExecutionFilter::default(), &chart),
+            || worker.aggregate(&every_execution, &chart),
             |groups| groups.len() == 1 && groups[0].count[0] == args.workers as u64,
             "a short aggregate",
         )
@@ -194,7 +195,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
             style: polab_api::ChartStyle::default(),
         };
         time_reads(
-            || worker.chart(&ExecutionFilter::default(), &svg, polab_api::Format::Svg),
+            || worker.chart(&every_execution, &svg, polab_api::Format::Svg),
             |drawn| drawn.starts_with("<svg"),
             "not an SVG",
         )
