@@ -18,6 +18,11 @@
 //! assert_eq!(episode.length, 200);
 //! # Ok::<(), polab_envs::EnvError>(())
 //! ```
+//!
+//! The modules, from the bottom up: `error`, `rng`, `space`, `window` and `render`; then
+//! `controller`, `env` and `spec`; `kind` (an entry point with its parameters); the
+//! environments, [`native`] and [`bridge`], which define their kinds; the `registry` over them;
+//! [`rollout`] beside it. None names one above it (`scripts/module-cycles crates/envs`).
 
 pub mod bridge;
 mod controller;
