@@ -18,19 +18,32 @@
 //! assert_eq!(episode.length, 200);
 //! # Ok::<(), polab_envs::EnvError>(())
 //! ```
+//!
+//! The modules, from the bottom up: `error`, `rng`, `space`, `window` and `render`; then
+//! `controller`, `env` and `spec`; `kind` (an entry point with its parameters); the
+//! environments, [`native`] and [`bridge`], which define their kinds; the `registry` over them;
+//! [`rollout`] beside it. None names one above it (`scripts/module-cycles crates/envs`).
 
 pub mod bridge;
 mod controller;
 mod env;
+mod error;
+mod kind;
 pub mod native;
 mod registry;
 mod render;
+mod rng;
 pub mod rollout;
 mod space;
+mod spec;
 mod window;
 
 pub use controller::{Controller, RandomController};
-pub use env::{DEFAULT_SEED, Env, EnvError, EnvRng, Model, NativeEnv, Outcome, Step, check_action};
-pub use registry::{BuildFn, EnvSpec, ExternalBuildFn, Kind, Params, Registry};
+pub use env::{DEFAULT_SEED, Env, Model, NativeEnv, Outcome, Step, check_action};
+pub use error::{EnvError, ParamError};
+pub use kind::{BuildFn, ExternalBuildFn, Kind};
+pub use registry::Registry;
+pub use rng::EnvRng;
 pub use space::BoxSpace;
+pub use spec::{EnvSpec, Params};
 pub use window::Window;
