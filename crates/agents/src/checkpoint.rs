@@ -1,34 +1,51 @@
 //! Checkpoints: a run's whole state in one directory, `DIR/checkpoint/`, written beside the old
 //! one and swapped in by renames, so a crash while writing leaves the previous checkpoint whole.
 //!
-//! Layout: `config.json` (the run's [`TrainConfig`]), the learner's burnpack files and
-//! `duals.json` (see `Sac::save`), `progress.json` (counters, the current episode's actions,
-//! generator state) and `replay.bin` (the replay buffer, postcard-encoded).
+//! Layout: `config.json` (the run's configuration), the learner's burnpack files (networks,
+//! targets, optimizer states) and `duals.json` (alpha, sigma, the update count),
+//! `progress.json` (the training loop's counters, the current episode's actions, generator
+//! state) and `replay.bin` (the replay buffer, postcard-encoded). The configuration and the
+//! progress are the training loop's; this module stores what it is given.
 
 use std::path::{Path, PathBuf};
 
-use burn::prelude::Device;
+use burn::prelude::Module;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
+use crate::duals::{Alpha, Sigma};
+use crate::error::CheckpointError;
 use crate::replay::ReplayBuffer;
-use crate::sac::{Dims, Sac, SacConfig};
-use crate::train::{Progress, TrainConfig, TrainError};
+use crate::sac::{Sac, Safety};
 
 fn current(dir: &Path) -> PathBuf {
     dir.join("checkpoint")
 }
 
-fn io(what: &str, path: &Path, e: impl std::fmt::Display) -> TrainError {
-    TrainError::Checkpoint(format!("{what} {}: {e}", path.display()))
+fn io(action: &'static str, path: &Path, source: std::io::Error) -> CheckpointError {
+    CheckpointError::Io {
+        action,
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn format(action: &'static str, path: &Path, e: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError::Format {
+        action,
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
 }
 
 /// Writes a checkpoint of the run into `dir/checkpoint`, replacing the previous one atomically.
 pub(crate) fn save(
     dir: &Path,
-    config: &TrainConfig,
+    config: &impl Serialize,
     sac: &Sac,
     replay: &ReplayBuffer,
-    progress: &Progress,
-) -> Result<(), TrainError> {
+    progress: &impl Serialize,
+) -> Result<(), CheckpointError> {
     let fresh = dir.join("checkpoint.tmp");
     let old = dir.join("checkpoint.old");
     for stale in [&fresh, &old] {
@@ -37,22 +54,22 @@ pub(crate) fn save(
         }
     }
     std::fs::create_dir_all(&fresh).map_err(|e| io("creating", &fresh, e))?;
-    let write = |name: &str, bytes: Vec<u8>| {
+    let write = |name: &str, bytes: Result<Vec<u8>, String>| {
         let path = fresh.join(name);
+        let bytes = bytes.map_err(|e| format("encoding", &path, e))?;
         std::fs::write(&path, bytes).map_err(|e| io("writing", &path, e))
     };
-    let json = |e: serde_json::Error| TrainError::Checkpoint(format!("encoding: {e}"));
+    let text = |e: serde_json::Error| e.to_string();
     write(
         "config.json",
-        serde_json::to_vec_pretty(config).map_err(json)?,
+        serde_json::to_vec_pretty(config).map_err(text),
     )?;
-    write("progress.json", serde_json::to_vec(progress).map_err(json)?)?;
+    write("progress.json", serde_json::to_vec(progress).map_err(text))?;
     write(
         "replay.bin",
-        postcard::to_stdvec(replay)
-            .map_err(|e| TrainError::Checkpoint(format!("encoding replay: {e}")))?,
+        postcard::to_stdvec(replay).map_err(|e| e.to_string()),
     )?;
-    sac.save(&fresh).map_err(TrainError::Checkpoint)?;
+    save_learner(sac, &fresh)?;
     let target = current(dir);
     if target.exists() {
         std::fs::rename(&target, &old).map_err(|e| io("moving", &target, e))?;
@@ -65,28 +82,149 @@ pub(crate) fn save(
 }
 
 /// The configuration of the run checkpointed in `dir`.
-pub(crate) fn read_config(dir: &Path) -> Result<TrainConfig, TrainError> {
+pub(crate) fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, CheckpointError> {
     let path = current(dir).join("config.json");
     let bytes = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| io("parsing", &path, e))
+    serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
 }
 
-/// The learner, replay buffer and progress of the run checkpointed in `dir`.
-pub(crate) fn load(
+/// `sac` restored to the learner, and the replay buffer and progress, of the run checkpointed
+/// in `dir`. `sac` must be built for the checkpoint's configuration: every weight, optimizer
+/// state and dual is overwritten, so its seed does not matter.
+pub(crate) fn load<P: DeserializeOwned>(
     dir: &Path,
-    config: SacConfig,
-    dims: Dims,
-    device: &Device,
-) -> Result<(Sac, ReplayBuffer, Progress), TrainError> {
+    sac: Sac,
+) -> Result<(Sac, ReplayBuffer, P), CheckpointError> {
     let root = current(dir);
     let read = |name: &str| {
         let path = root.join(name);
         std::fs::read(&path).map_err(|e| io("reading", &path, e))
     };
-    let progress: Progress = serde_json::from_slice(&read("progress.json")?)
-        .map_err(|e| io("parsing", &root.join("progress.json"), e))?;
+    let progress: P = serde_json::from_slice(&read("progress.json")?)
+        .map_err(|e| format("parsing", &root.join("progress.json"), e))?;
     let replay: ReplayBuffer = postcard::from_bytes(&read("replay.bin")?)
-        .map_err(|e| io("decoding", &root.join("replay.bin"), e))?;
-    let sac = Sac::load(config, dims, device, &root).map_err(TrainError::Checkpoint)?;
+        .map_err(|e| format("decoding", &root.join("replay.bin"), e))?;
+    let sac = load_learner(sac, &root)?;
     Ok((sac, replay, progress))
+}
+
+/// The dual variables and counters of a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct Duals {
+    alpha: Alpha,
+    sigma: Option<Sigma>,
+    updates: u64,
+}
+
+/// Where a part of the learner is kept: its name in errors and its file.
+struct Part {
+    name: &'static str,
+    file: &'static str,
+}
+
+const ACTOR: Part = Part {
+    name: "actor",
+    file: "actor.bpk",
+};
+const CRITIC: Part = Part {
+    name: "critic",
+    file: "critic.bpk",
+};
+const TARGET: Part = Part {
+    name: "target",
+    file: "critic_target.bpk",
+};
+const ACTOR_OPTIM: Part = Part {
+    name: "actor optimizer",
+    file: "actor_optim.bpk",
+};
+const CRITIC_OPTIM: Part = Part {
+    name: "critic optimizer",
+    file: "critic_optim.bpk",
+};
+const COST_CRITIC: Part = Part {
+    name: "cost critic",
+    file: "cost_critic.bpk",
+};
+const COST_TARGET: Part = Part {
+    name: "cost target",
+    file: "cost_critic_target.bpk",
+};
+const COST_OPTIM: Part = Part {
+    name: "cost optimizer",
+    file: "cost_critic_optim.bpk",
+};
+const DUALS: &str = "duals.json";
+
+impl Part {
+    /// Runs `record` on this part's file in `dir`, naming the part in its error.
+    fn record<T>(
+        &self,
+        action: &'static str,
+        dir: &Path,
+        record: impl FnOnce(&Path) -> Result<T, burn::store::RecordError>,
+    ) -> Result<T, CheckpointError> {
+        let path = dir.join(self.file);
+        record(&path).map_err(|source| CheckpointError::Record {
+            action,
+            part: self.name,
+            path,
+            source,
+        })
+    }
+
+    fn save(&self, dir: &Path, module: &impl Module) -> Result<(), CheckpointError> {
+        self.record("saving", dir, |path| module.clone().save_file(path))
+    }
+
+    fn load<M: Module>(&self, dir: &Path, module: M) -> Result<M, CheckpointError> {
+        self.record("loading", dir, |path| module.try_load_file(path))
+    }
+}
+
+/// Writes the learner's networks, targets, optimizer states and duals into `dir`.
+fn save_learner(sac: &Sac, dir: &Path) -> Result<(), CheckpointError> {
+    ACTOR.save(dir, &sac.actor)?;
+    CRITIC.save(dir, &sac.critic)?;
+    TARGET.save(dir, &sac.target)?;
+    ACTOR_OPTIM.record("saving", dir, |path| sac.actor_optim.save(path))?;
+    CRITIC_OPTIM.record("saving", dir, |path| sac.critic_optim.save(path))?;
+    if let Some(s) = &sac.safety {
+        COST_CRITIC.save(dir, &s.critic)?;
+        COST_TARGET.save(dir, &s.target)?;
+        COST_OPTIM.record("saving", dir, |path| s.optim.save(path))?;
+    }
+    let duals = Duals {
+        alpha: sac.alpha.clone(),
+        sigma: sac.safety.as_ref().map(|s| s.sigma.clone()),
+        updates: sac.updates,
+    };
+    let path = dir.join(DUALS);
+    let json = serde_json::to_vec_pretty(&duals).map_err(|e| format("encoding", &path, e))?;
+    std::fs::write(&path, json).map_err(|e| io("writing", &path, e))
+}
+
+/// `sac` with what [`save_learner`] wrote into `dir`.
+fn load_learner(mut sac: Sac, dir: &Path) -> Result<Sac, CheckpointError> {
+    sac.actor = ACTOR.load(dir, sac.actor)?;
+    sac.critic = CRITIC.load(dir, sac.critic)?;
+    sac.target = TARGET.load(dir, sac.target)?;
+    sac.actor_optim = ACTOR_OPTIM.record("loading", dir, |path| sac.actor_optim.load(path))?;
+    sac.critic_optim = CRITIC_OPTIM.record("loading", dir, |path| sac.critic_optim.load(path))?;
+    let path = dir.join(DUALS);
+    let json = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
+    let duals: Duals = serde_json::from_slice(&json).map_err(|e| format("parsing", &path, e))?;
+    sac.alpha = duals.alpha;
+    sac.updates = duals.updates;
+    if let Some(s) = sac.safety.take() {
+        let sigma = duals.sigma.ok_or(CheckpointError::MissingSigma { path })?;
+        sac.safety = Some(Safety {
+            critic: COST_CRITIC.load(dir, s.critic)?,
+            target: COST_TARGET.load(dir, s.target)?,
+            optim: COST_OPTIM.record("loading", dir, |path| s.optim.load(path))?,
+            sigma,
+            limit: s.limit,
+        });
+    }
+    Ok(sac)
 }

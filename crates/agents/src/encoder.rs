@@ -11,6 +11,8 @@ use burn::nn::{Gru, GruConfig, Identity, Initializer, Linear, LinearConfig, Lstm
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::error::ConfigError;
+
 /// Which sequence layer reads the window.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -26,11 +28,11 @@ pub enum EncoderKind {
 }
 
 impl std::str::FromStr for EncoderKind {
-    type Err = String;
+    type Err = ConfigError;
 
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, ConfigError> {
         serde_json::from_value(serde_json::Value::String(s.to_lowercase()))
-            .map_err(|_| format!("`{s}` is not an encoder (mlp, lstm, gru, attention)"))
+            .map_err(|_| ConfigError::UnknownEncoder(s.to_owned()))
     }
 }
 
@@ -81,15 +83,18 @@ impl Default for EncoderConfig {
 
 impl EncoderConfig {
     /// Checks the values a user can get wrong, naming the field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.hidden == 0 {
-            return Err("encoder.hidden must be at least 1".into());
+            return Err(ConfigError::invalid("encoder.hidden", "must be at least 1"));
         }
         if self.layers == 0 && self.kind == EncoderKind::Mlp {
-            return Err("encoder.layers must be at least 1 for an mlp".into());
+            return Err(ConfigError::invalid(
+                "encoder.layers",
+                "must be at least 1 for an mlp",
+            ));
         }
         if self.kind == EncoderKind::Attention && self.heads == 0 {
-            return Err("encoder.heads must be at least 1".into());
+            return Err(ConfigError::invalid("encoder.heads", "must be at least 1"));
         }
         Ok(())
     }

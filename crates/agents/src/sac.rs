@@ -1,8 +1,7 @@
 //! Safety-aware soft actor-critic (thesis algorithm 1): SAC (Haarnoja et al. 2018b) with twin
-//! cost critics and a Lagrange multiplier sigma on the cost constraint.
-
-use std::path::Path;
-use std::sync::mpsc;
+//! cost critics and a Lagrange multiplier sigma on the cost constraint. [`Sac::update`] is the
+//! algorithm; its equations are in `losses.rs` and [`crate::duals`], its threads in
+//! `schedule.rs`, and a learner's saving and loading in `checkpoint.rs`.
 
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
@@ -11,9 +10,12 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::duals::{Alpha, CostLimitSchedule, Sigma, discounted_limit};
-use crate::encoder::{EncoderConfig, EncoderKind};
+use crate::encoder::EncoderConfig;
+use crate::error::{ConfigError, SacError, UpdateError};
+use crate::losses;
 use crate::networks::{Actor, TwinQ};
 use crate::replay::Batch;
+use crate::schedule::{Handoff, Later, Schedule, TwinLoss};
 use crate::target::polyak;
 
 /// Every setting of the learner. Defaults follow the thesis's appendix A where it gives one.
@@ -89,20 +91,26 @@ impl Default for SacConfig {
 
 impl SacConfig {
     /// Checks every value, naming the field at fault.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         self.encoder.validate()?;
-        let in_unit = |name: &str, v: f64| {
+        let in_unit = |field: &'static str, v: f64| {
             if (0.0..=1.0).contains(&v) {
                 Ok(())
             } else {
-                Err(format!("{name} must lie in [0, 1], got {v}"))
+                Err(ConfigError::invalid(
+                    field,
+                    format!("must lie in [0, 1], got {v}"),
+                ))
             }
         };
-        let positive = |name: &str, v: f64| {
+        let positive = |field: &'static str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(format!("{name} must be a positive number, got {v}"))
+                Err(ConfigError::invalid(
+                    field,
+                    format!("must be a positive number, got {v}"),
+                ))
             }
         };
         in_unit("gamma", self.gamma)?;
@@ -113,36 +121,43 @@ impl SacConfig {
         positive("alpha_learning_rate", self.alpha_learning_rate)?;
         positive("sigma_learning_rate", self.sigma_learning_rate)?;
         if self.batch_size == 0 {
-            return Err("batch_size must be at least 1".into());
+            return Err(ConfigError::invalid("batch_size", "must be at least 1"));
         }
         if !(self.initial_sigma.is_finite() && self.initial_sigma >= 0.0) {
-            return Err(format!(
-                "initial_sigma must be >= 0, got {}",
-                self.initial_sigma
+            return Err(ConfigError::invalid(
+                "initial_sigma",
+                format!("must be >= 0, got {}", self.initial_sigma),
             ));
         }
         if let Some(d) = self.cost_limit
             && !(d.is_finite() && d >= 0.0)
         {
-            return Err(format!("cost_limit must be a non-negative number, got {d}"));
+            return Err(ConfigError::invalid(
+                "cost_limit",
+                format!("must be a non-negative number, got {d}"),
+            ));
         }
         if let Some(s) = &self.cost_limit_schedule {
             let Some(d) = self.cost_limit else {
-                return Err("cost_limit_schedule needs a cost_limit".into());
+                return Err(ConfigError::invalid(
+                    "cost_limit_schedule",
+                    "needs a cost_limit",
+                ));
             };
             if s.start.is_nan() || s.start < d {
-                return Err(format!(
-                    "cost_limit_schedule.start must be >= cost_limit ({d}), got {}",
-                    s.start
+                return Err(ConfigError::invalid(
+                    "cost_limit_schedule.start",
+                    format!("must be >= cost_limit ({d}), got {}", s.start),
                 ));
             }
             if s.shape == crate::duals::ScheduleShape::Exponential
                 && s.start.is_finite()
                 && d <= 0.0
             {
-                return Err(
-                    "an exponential cost_limit_schedule needs a positive cost_limit".into(),
-                );
+                return Err(ConfigError::invalid(
+                    "cost_limit_schedule.shape",
+                    "\"exponential\" needs a positive cost_limit",
+                ));
             }
         }
         Ok(())
@@ -186,47 +201,31 @@ pub struct UpdateStats {
     pub cost_threshold: f64,
 }
 
-/// Why a gradient step was refused.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum UpdateError {
-    /// A loss was NaN or infinite; no parameter was changed by the step.
-    #[error(
-        "the {which} loss is {value} (not finite) at update {update}; the networks were left as they were"
-    )]
-    NonFiniteLoss {
-        /// Which loss.
-        which: &'static str,
-        /// Its value.
-        value: f64,
-        /// The update's number.
-        update: u64,
-    },
-}
-
 /// The cost critics and their dual, present only under a cost limit.
-struct Safety {
-    critic: TwinQ,
-    target: TwinQ,
-    optim: ModuleOptimizer,
-    sigma: Sigma,
-    limit: f64,
+pub(crate) struct Safety {
+    pub(crate) critic: TwinQ,
+    pub(crate) target: TwinQ,
+    pub(crate) optim: ModuleOptimizer,
+    pub(crate) sigma: Sigma,
+    pub(crate) limit: f64,
 }
 
-/// The learner: networks, targets, optimizers and dual variables.
+/// The learner: networks, targets, optimizers and dual variables. The fields are the crate's
+/// for the checkpoint module, which saves and restores them.
 pub struct Sac {
     config: SacConfig,
     dims: Dims,
     device: Device,
-    actor: Actor,
-    critic: TwinQ,
-    target: TwinQ,
-    actor_optim: ModuleOptimizer,
-    critic_optim: ModuleOptimizer,
-    safety: Option<Safety>,
-    alpha: Alpha,
-    updates: u64,
-    /// The threads an update's tasks run on, `None` on one thread (see [`Task`]).
-    workers: Option<rayon::ThreadPool>,
+    pub(crate) actor: Actor,
+    pub(crate) critic: TwinQ,
+    pub(crate) target: TwinQ,
+    pub(crate) actor_optim: ModuleOptimizer,
+    pub(crate) critic_optim: ModuleOptimizer,
+    pub(crate) safety: Option<Safety>,
+    pub(crate) alpha: Alpha,
+    pub(crate) updates: u64,
+    /// Where an update's tasks run.
+    schedule: Schedule,
 }
 
 impl std::fmt::Debug for Sac {
@@ -249,10 +248,51 @@ pub struct ParamCounts {
     pub cost_critics: usize,
 }
 
+/// A batch as the update's tensors, with the noise of its two policy samples.
+struct BatchTensors {
+    window: Tensor<3>,
+    next_window: Tensor<3>,
+    action: Tensor<2>,
+    not_done: Tensor<2>,
+    rewards: Tensor<2>,
+    costs: Tensor<2>,
+    next_noise: Tensor<2>,
+    actor_noise: Tensor<2>,
+}
+
+/// A loss's value and its gradients.
+struct Loss {
+    value: f64,
+    grads: GradientsParams,
+}
+
+impl Loss {
+    /// `loss` and its gradients with respect to `module`'s parameters.
+    fn of<M: Module>(loss: Tensor<1>, module: &M) -> Self {
+        Self {
+            value: scalar(&loss),
+            grads: GradientsParams::from_grads(loss.backward(), module),
+        }
+    }
+}
+
+/// The actor's loss and what the duals and the statistics need of it.
+struct ActorLoss {
+    loss: Loss,
+    mean_log_prob: f64,
+    q_mean: f64,
+    cost_q_mean: Option<f64>,
+}
+
 impl Sac {
     /// A learner with networks initialised from `seed` on `device`, a base (non-autodiff)
     /// device; gradients are taken on its autodiff twin.
-    pub fn new(config: SacConfig, dims: Dims, device: &Device, seed: u64) -> Result<Self, String> {
+    pub fn new(
+        config: SacConfig,
+        dims: Dims,
+        device: &Device,
+        seed: u64,
+    ) -> Result<Self, SacError> {
         // Burn draws initial weights from one process-wide generator: seeding it and drawing
         // every weight under one lock keeps learners built on parallel threads (tests, a worker
         // running several jobs) reproducible.
@@ -282,20 +322,11 @@ impl Sac {
             &ad,
         ));
         let critic = twin();
-        let lanes = task_threads(
+        let schedule = Schedule::new(
             config.encoder.kind,
             config.cost_limit.is_some(),
             crate::threads(),
-        );
-        let workers = (lanes > 0)
-            .then(|| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(lanes)
-                    .thread_name(|i| format!("polab-update-{i}"))
-                    .build()
-                    .map_err(|e| format!("cannot start the update's threads: {e}"))
-            })
-            .transpose()?;
+        )?;
         let safety = config.cost_limit.map(|d| {
             let critic = twin();
             Safety {
@@ -319,7 +350,7 @@ impl Sac {
                 -(dims.action as f64),
             ),
             updates: 0,
-            workers,
+            schedule,
             config,
             dims,
             device: base,
@@ -384,6 +415,25 @@ impl Sac {
         )
     }
 
+    /// `batch` as tensors, and the noise of the next and the current actions, drawn in that
+    /// order from `rng`.
+    fn tensors(&self, batch: &Batch, rng: &mut impl Rng) -> BatchTensors {
+        let rows = batch.size;
+        BatchTensors {
+            window: self.window_tensor(&batch.windows, rows),
+            next_window: self.window_tensor(&batch.next_windows, rows),
+            action: Tensor::from_data(
+                TensorData::new(batch.actions.clone(), [rows, self.dims.action]),
+                &self.device,
+            ),
+            not_done: self.column(&batch.not_done),
+            rewards: self.column(&batch.rewards),
+            costs: self.column(&batch.costs),
+            next_noise: self.noise(rows, rng),
+            actor_noise: self.noise(rows, rng),
+        }
+    }
+
     /// Actions for `rows` windows (`[rows, L, H]` row-major): sampled from the policy when
     /// `explore`, else the deterministic `tanh(mean)`.
     pub fn act(&self, windows: &[f32], rows: usize, explore: bool, rng: &mut impl Rng) -> Vec<f32> {
@@ -409,149 +459,108 @@ impl Sac {
         discounted_limit(episodic, self.config.gamma, self.dims.horizon)
     }
 
-    /// One gradient step on `batch` (algorithm 1's inner loop): the critics, the cost critics,
-    /// the actor, then alpha and sigma, then the targets. Every loss is computed from the
-    /// parameters as they were before the step, as in Haarnoja et al.'s reference
-    /// implementation, so that a non-finite loss is caught before anything changes. `step` is
-    /// the environment step, for the cost-limit schedule.
+    /// One gradient step on `batch` (algorithm 1's inner loop): the targets, the critics' and
+    /// the cost critics' losses, the actor's, then, if every loss is finite, the optimiser
+    /// steps, alpha, sigma and the target networks. Every loss is computed from the parameters
+    /// as they were before the step, as in Haarnoja et al.'s reference implementation, so that a
+    /// non-finite loss is caught before anything changes. `step` is the environment step, for
+    /// the cost-limit schedule. The losses' and the steps' tasks run where the learner's
+    /// schedule puts them; results do not depend on where.
     pub fn update(
         &mut self,
         batch: &Batch,
         step: u64,
         rng: &mut impl Rng,
     ) -> Result<UpdateStats, UpdateError> {
-        let rows = batch.size;
-        let gamma = self.config.gamma;
-        let lr = self.config.learning_rate;
-        let alpha = self.alpha.value();
-        let updates = self.updates;
-        let window = self.window_tensor(&batch.windows, rows);
-        let next_window = self.window_tensor(&batch.next_windows, rows);
-        let action = Tensor::from_data(
-            TensorData::new(batch.actions.clone(), [rows, self.dims.action]),
-            &self.device,
-        );
-        let not_done = self.column(&batch.not_done);
-        let rewards = self.column(&batch.rewards);
-        let costs = self.column(&batch.costs);
-        let next_noise = self.noise(rows, rng);
-        let actor_noise = self.noise(rows, rng);
-
-        // The three losses share no tracked tensor (the actor's sees frozen critics and detached
-        // features), so each is built and differentiated on a thread of its own, and under a
-        // sequence layer the targets on a fourth: the critics' loss needs them last. (The
-        // MLP's targets are too small for that: a third thread on two cores made its update
-        // 20% slower, time slices being as long as the update.) With a single thread beside
-        // the caller's and cost critics, both critics' losses run on it in turn while the
-        // caller computes the targets and then the actor's loss (see [`task_threads`]).
-        // Channels carry what one needs of another: the next actions for the cost targets,
-        // the critics' window features for the actor's loss. With one thread allowed the same
-        // tasks run in turn, each channel's sender first. Nothing is stepped until every loss
-        // is known to be finite.
-        let workers = self.workers.as_ref();
-        let lanes = workers.map_or(0, rayon::ThreadPool::current_num_threads);
-        let targets_apart = lanes > 0 && self.config.encoder.kind != EncoderKind::Mlp;
-        let twins_together = lanes == 1 && self.safety.is_some();
+        let (gamma, alpha, update) = (self.config.gamma, self.alpha.value(), self.updates);
+        let BatchTensors {
+            window,
+            next_window,
+            action,
+            not_done,
+            rewards,
+            costs,
+            next_noise,
+            actor_noise,
+        } = self.tensors(batch, rng);
+        let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
         let (actor, critic, target) = (&self.actor, &self.critic, &self.target);
         let safety = self.safety.as_ref();
-        let (window, next_window, action, not_done) = (&window, &next_window, &action, &not_done);
-        let (critic_step, cost_step, actor_step) = in_scope(workers, |s| {
-            let (next_tx, next_rx) = mpsc::channel();
-            let (features_tx, features_rx) = mpsc::channel();
-            let (cost_features_tx, cost_features_rx) = mpsc::channel();
-            // Targets, without a graph: y = r + gamma (1 - done) (min Q'(s', a') - alpha
-            // log pi(a'|s')), a' ~ pi(s'). A truncated step keeps not_done = 1: its s' is a
-            // real state to bootstrap from.
-            let targets = move || {
-                let next = actor.valid().sample(next_window.clone(), next_noise);
-                if safety.is_some() {
-                    next_tx
-                        .send(next.action.clone())
-                        .expect("the cost critics' task waits for the next actions");
-                }
-                let (t1, t2) = target.forward(next_window.clone(), next.action);
-                let soft_next = t1.min_pair(t2) - next.log_prob * alpha;
-                rewards + not_done.clone() * soft_next * gamma
-            };
-            let (y_tx, y_rx) = mpsc::channel();
-            let (targets, targets_here): (Box<dyn FnOnce() -> Tensor<2> + Send>, _) =
-                if targets_apart {
-                    let task = Task::start(s, targets);
-                    (Box::new(move || task.join()), None)
-                } else if twins_together {
-                    let received = move || y_rx.recv().expect("the caller sends the targets");
-                    (Box::new(received), Some(targets))
-                } else {
-                    (Box::new(targets), None)
-                };
-            let critic_td =
-                move |features| td_step(critic, features, action, "critic", updates, targets);
-            // Cost critics: y_c = c + gamma (1 - done) max(Qc1', Qc2')(s', a'), pessimistic
-            // about cost as the thesis's negated "safety bonus" with clipped double Q is.
-            let cost_td = safety.map(|safety| {
-                move |features| {
-                    td_step(
-                        &safety.critic,
-                        features,
-                        action,
-                        "cost critic",
-                        updates,
-                        || {
-                            let next_action = next_rx
-                                .recv()
-                                .expect("the targets' task sends the next actions");
-                            let (c1, c2) = safety.target.forward(next_window.clone(), next_action);
-                            costs + not_done.clone() * c1.max_pair(c2) * gamma
-                        },
-                    )
-                }
-            });
-            let critic_features = move || shared_features(critic, window, &features_tx);
-            let cost_features = safety
-                .map(|safety| move || shared_features(&safety.critic, window, &cost_features_tx));
-            let twins: Box<dyn FnOnce() -> (TdStep, Option<TdStep>) + Send> = if twins_together {
-                // The cost critics first: their targets need only the next actions, the first
-                // of what the caller computes.
-                let both = Task::start(s, move || {
-                    let features = critic_features();
-                    let cost_features = cost_features.map(|f| f());
-                    let cost_step = cost_td.zip(cost_features).map(|(td, f)| td(f));
-                    (critic_td(features), cost_step)
-                });
-                Box::new(move || both.join())
-            } else {
-                let critic_step = Task::start(s, move || critic_td(critic_features()));
-                let cost_step = cost_td
-                    .zip(cost_features)
-                    .map(|(td, features)| Task::start(s, move || td(features())));
-                Box::new(move || (critic_step.join(), cost_step.map(Task::join)))
-            };
-            if let Some(targets) = targets_here {
-                // The send fails only when the critics' task panicked; the scope re-raises that.
-                drop(y_tx.send(targets()));
-            }
-            let actor_step = actor_step(
-                actor,
-                critic,
-                safety,
-                window,
-                actor_noise,
-                alpha,
-                &features_rx,
-                &cost_features_rx,
-                updates,
-            );
-            let (critic_step, cost_step) = twins();
-            (critic_step, cost_step, actor_step)
-        });
-        let (q_loss, critic_grads) = critic_step?;
-        let (cost_q_loss, cost_grads) = cost_step.transpose()?.unzip();
-        let actor_step = actor_step?;
 
-        // Every loss is finite: apply the steps, each network's on its own thread as well, but
-        // for the cost critics' on the caller's beside one thread that took both critics'
-        // losses.
-        let tau = self.config.tau;
+        let (critic_loss, cost_loss, actor_loss) = self.schedule.losses(
+            // Targets, without a graph: a' ~ pi(s'), then the soft Bellman backup. The next
+            // actions go on to the cost critics' targets.
+            move |next_actions: &Handoff<Tensor<2>>| {
+                let next = actor.valid().sample(next_window.clone(), next_noise);
+                next_actions.send(|| next.action.clone());
+                let estimates = target.forward(next_window.clone(), next.action);
+                losses::soft_q_target(
+                    rewards,
+                    not_done.clone(),
+                    estimates,
+                    next.log_prob,
+                    alpha,
+                    gamma,
+                )
+            },
+            // The critics' loss against those targets; their window features go on to the
+            // actor's loss.
+            TwinLoss {
+                features: move || with_detached(critic.features(window.clone().autodiff())),
+                loss: move |features, y: Later<'_, Tensor<2>>| {
+                    let (q1, q2) = critic.heads(features, action.clone().autodiff());
+                    Loss::of(losses::twin_td_loss(q1, q2, y().autodiff()), critic)
+                },
+            },
+            // The cost critics' loss against their own targets, from the same next actions.
+            safety.map(|safety| TwinLoss {
+                features: move || with_detached(safety.critic.features(window.clone().autodiff())),
+                loss: move |features, next_action: Later<'_, Tensor<2>>| {
+                    let (c1, c2) = safety.critic.heads(features, action.clone().autodiff());
+                    let estimates = safety.target.forward(next_window.clone(), next_action());
+                    let y = losses::cost_q_target(costs, not_done.clone(), estimates, gamma);
+                    Loss::of(losses::twin_td_loss(c1, c2, y.autodiff()), &safety.critic)
+                },
+            }),
+            // The actor's loss, through frozen critics: their gradients flow to the action, not
+            // to their weights, and they see the features their own losses computed.
+            move |features: Later<'_, [Tensor<2>; 2]>, cost_features: Option<Later<'_, _>>| {
+                let sample = actor.sample(window.clone().autodiff(), actor_noise.autodiff());
+                let (q1, q2) = critic
+                    .clone()
+                    .no_grad()
+                    .heads(features(), sample.action.clone());
+                let q = q1.min_pair(q2);
+                let cost = safety.zip(cost_features).map(|(safety, features)| {
+                    let (c1, c2) = safety
+                        .critic
+                        .clone()
+                        .no_grad()
+                        .heads(features(), sample.action.clone());
+                    (c1.max_pair(c2), safety.sigma.value())
+                });
+                let loss =
+                    losses::actor_loss(sample.log_prob.clone(), q.clone(), alpha, cost.clone());
+                ActorLoss {
+                    loss: Loss::of(loss, actor),
+                    mean_log_prob: scalar(&sample.log_prob.mean()),
+                    q_mean: scalar(&q.mean()),
+                    cost_q_mean: cost.map(|(c, _)| scalar(&c.mean())),
+                }
+            },
+        );
+
+        // Nothing is stepped unless every loss is finite.
+        let q_loss = finite("critic", critic_loss.value, update)?;
+        let cost_q_loss = cost_loss
+            .as_ref()
+            .map(|loss| finite("cost critic", loss.value, update))
+            .transpose()?;
+        let actor_value = finite("actor", actor_loss.loss.value, update)?;
+
+        // The optimiser steps. Each critic's target network follows it at once, on the same
+        // thread (Polyak averaging, algorithm 1's last lines): it depends on nothing else.
+        let (lr, tau) = (self.config.learning_rate, self.config.tau);
         let threshold = self
             .safety
             .as_ref()
@@ -559,36 +568,36 @@ impl Sac {
         let (actor, actor_optim) = (&mut self.actor, &mut self.actor_optim);
         let (critic, critic_optim, target) =
             (&mut self.critic, &mut self.critic_optim, &mut self.target);
-        in_scope(workers, |s| {
-            let critic = Task::start(s, || {
-                *critic = critic_optim.step(lr, critic.clone(), critic_grads);
-                *target = polyak(target.clone(), critic, tau);
-            });
-            let cost = self.safety.as_mut().zip(cost_grads).map(|(safety, grads)| {
-                Task::start(s.filter(|_| !twins_together), move || {
-                    safety.critic = safety.optim.step(lr, safety.critic.clone(), grads);
-                    safety.target = polyak(safety.target.clone(), &safety.critic, tau);
-                })
-            });
-            *actor = actor_optim.step(lr, actor.clone(), actor_step.grads);
-            critic.join();
-            cost.map(Task::join);
+        let cost_step = self.safety.as_mut().zip(cost_loss).map(|(safety, loss)| {
+            move || {
+                safety.critic = safety.optim.step(lr, safety.critic.clone(), loss.grads);
+                safety.target = polyak(safety.target.clone(), &safety.critic, tau);
+            }
         });
-        self.alpha
-            .update(actor_step.mean_log_prob, self.config.alpha_learning_rate);
+        self.schedule.steps(
+            move || {
+                *critic = critic_optim.step(lr, critic.clone(), critic_loss.grads);
+                *target = polyak(target.clone(), critic, tau);
+            },
+            cost_step,
+            move || *actor = actor_optim.step(lr, actor.clone(), actor_loss.loss.grads),
+        );
 
+        // The entropy temperature (equation 5.7), then the safety temperature (5.8).
+        self.alpha
+            .update(actor_loss.mean_log_prob, self.config.alpha_learning_rate);
         let mut stats = UpdateStats {
             q_loss,
-            actor_loss: actor_step.loss,
-            entropy: -actor_step.mean_log_prob,
+            actor_loss: actor_value,
+            entropy: -actor_loss.mean_log_prob,
             alpha: self.alpha.value(),
-            q_mean: actor_step.q_mean,
+            q_mean: actor_loss.q_mean,
             ..UpdateStats::default()
         };
         if let (Some(safety), Some(value), Some(cost_q_mean), Some(threshold)) = (
             self.safety.as_mut(),
             cost_q_loss,
-            actor_step.cost_q_mean,
+            actor_loss.cost_q_mean,
             threshold,
         ) {
             safety
@@ -604,77 +613,10 @@ impl Sac {
     }
 }
 
-/// Threads for the update's tasks beside the caller's own (the actor's), for a learner allowed
-/// `threads`: one per task that runs at once (the critics', the cost critics' when
-/// `constrained`, the targets' under a sequence layer), so that every task starts when it is
-/// spawned and no idle worker spins beside them.
-///
-/// A sequence layer's update keeps that many on any number of cores: its fused layers split
-/// their work into pieces for every core anyway. The MLP's tasks are all its parallelism, and
-/// a runnable thread more than the cores is a task waiting on the run queue: it gets at most
-/// one per core beside the caller's. On two cores its constrained update ran 125-131 updates
-/// per second with a thread for each critics' loss and 142-144 with one running both in turn
-/// (README, "Learner speed").
-fn task_threads(kind: EncoderKind, constrained: bool, threads: usize) -> usize {
-    if threads < 2 {
-        return 0;
-    }
-    let tasks = 1 + usize::from(constrained) + usize::from(kind != EncoderKind::Mlp);
-    match kind {
-        EncoderKind::Mlp => tasks.min(threads - 1),
-        _ => tasks,
-    }
-}
-
-/// `work` in a scope of the learner's threads, or on this one alone when it has none.
-fn in_scope<'scope, R>(
-    workers: Option<&rayon::ThreadPool>,
-    work: impl FnOnce(Option<&rayon::Scope<'scope>>) -> R,
-) -> R {
-    match workers {
-        Some(pool) => pool.in_place_scope(|s| work(Some(s))),
-        None => work(None),
-    }
-}
-
-/// A part of an update, on one of the learner's threads, or done at once on this one when the
-/// learner keeps to one thread (`POLAB_THREADS=1`, as a worker running one job per core does).
-/// The threads live as long as the learner: a thread started per task paid for its first
-/// matmuls' buffers and pages in every update.
-///
-/// There are as many threads as tasks that run at once, so every task starts when it is
-/// spawned, and one waiting on another's channel never holds up a task that has no thread.
-enum Task<T> {
-    Running(mpsc::Receiver<T>),
-    Done(T),
-}
-
-impl<T: Send> Task<T> {
-    fn start<'scope>(
-        scope: Option<&rayon::Scope<'scope>>,
-        work: impl FnOnce() -> T + Send + 'scope,
-    ) -> Self
-    where
-        T: 'scope,
-    {
-        match scope {
-            Some(scope) => {
-                let (done, result) = mpsc::sync_channel(1);
-                // The send fails only when the caller has panicked and gone; nothing waits then.
-                scope.spawn(move |_| drop(done.send(work())));
-                Self::Running(result)
-            }
-            None => Self::Done(work()),
-        }
-    }
-
-    /// The task's result; a task that panicked is re-raised by the scope, after this.
-    fn join(self) -> T {
-        match self {
-            Self::Running(result) => result.recv().expect("an update task panicked"),
-            Self::Done(value) => value,
-        }
-    }
+/// A critic's tracked `features` and a detached copy, for the actor's loss.
+fn with_detached(features: [Tensor<2>; 2]) -> ([Tensor<2>; 2], [Tensor<2>; 2]) {
+    let copy = features.clone().map(Tensor::detach);
+    (features, copy)
 }
 
 /// `Err` naming the loss when `value` is not finite.
@@ -690,94 +632,6 @@ fn finite(which: &'static str, value: f64, update: u64) -> Result<f64, UpdateErr
     }
 }
 
-/// A twin critic's loss and its gradients.
-type TdStep = Result<(f64, GradientsParams), UpdateError>;
-
-/// `critic`'s features of `window`, tracked, after sending a detached copy to the actor's task.
-fn shared_features(
-    critic: &TwinQ,
-    window: &Tensor<3>,
-    to_actor: &mpsc::Sender<[Tensor<2>; 2]>,
-) -> [Tensor<2>; 2] {
-    let features = critic.features(window.clone().autodiff());
-    to_actor
-        .send(features.clone().map(Tensor::detach))
-        .expect("the actor's thread waits for the critics' features");
-    features
-}
-
-/// A twin critic's loss, the mean squared TD error of both networks against the targets
-/// `y()`, and its gradients, from its features of the window. The estimates are made before
-/// the targets are asked for, so that this loss waits for them no longer than it must.
-fn td_step(
-    critic: &TwinQ,
-    features: [Tensor<2>; 2],
-    action: &Tensor<2>,
-    which: &'static str,
-    update: u64,
-    y: impl FnOnce() -> Tensor<2>,
-) -> TdStep {
-    let (q1, q2) = critic.heads(features, action.clone().autodiff());
-    let y = y().autodiff();
-    let loss = (q1 - y.clone()).powi_scalar(2).mean() + (q2 - y).powi_scalar(2).mean();
-    let value = finite(which, scalar(&loss), update)?;
-    Ok((value, GradientsParams::from_grads(loss.backward(), critic)))
-}
-
-/// The actor's loss and what the duals need of it, computed before any network steps.
-struct ActorStep {
-    loss: f64,
-    grads: GradientsParams,
-    mean_log_prob: f64,
-    q_mean: f64,
-    cost_q_mean: Option<f64>,
-}
-
-/// The actor's loss (equation 5.9), `alpha log pi - min Q + sigma max Qc`, with frozen critics
-/// (their gradients flow to the action, not to their weights) over the window features the
-/// critics' threads send, and its gradients.
-#[allow(clippy::too_many_arguments)]
-fn actor_step(
-    actor: &Actor,
-    critic: &TwinQ,
-    safety: Option<&Safety>,
-    window: &Tensor<3>,
-    noise: Tensor<2>,
-    alpha: f64,
-    features: &mpsc::Receiver<[Tensor<2>; 2]>,
-    cost_features: &mpsc::Receiver<[Tensor<2>; 2]>,
-    update: u64,
-) -> Result<ActorStep, UpdateError> {
-    let received = "the critics' threads send their features";
-    let sample = actor.sample(window.clone().autodiff(), noise.autodiff());
-    let (p1, p2) = critic
-        .clone()
-        .no_grad()
-        .heads(features.recv().expect(received), sample.action.clone());
-    let q_pi = p1.min_pair(p2);
-    let mut loss = sample.log_prob.clone() * alpha - q_pi.clone();
-    let cost_pi = safety.map(|safety| {
-        let (c1, c2) = safety
-            .critic
-            .clone()
-            .no_grad()
-            .heads(cost_features.recv().expect(received), sample.action.clone());
-        (c1.max_pair(c2), safety.sigma.value())
-    });
-    if let Some((cost_pi, sigma)) = &cost_pi {
-        loss = loss + cost_pi.clone() * *sigma;
-    }
-    let loss = loss.mean();
-    let value = finite("actor", scalar(&loss), update)?;
-    Ok(ActorStep {
-        loss: value,
-        grads: GradientsParams::from_grads(loss.backward(), actor),
-        mean_log_prob: scalar(&sample.log_prob.mean()),
-        q_mean: scalar(&q_pi.mean()),
-        cost_q_mean: cost_pi.map(|(c, _)| scalar(&c.mean())),
-    })
-}
-
 /// `module` with every parameter drawn now. Burn initialises parameters lazily, at first use,
 /// which would draw from its generator outside the lock held in [`Sac::new`].
 fn materialized<M: Module>(module: M) -> M {
@@ -789,120 +643,6 @@ fn materialized<M: Module>(module: M) -> M {
     }
     module.visit(&mut Touch);
     module
-}
-
-/// The dual variables and counters of a checkpoint.
-#[derive(Serialize, Deserialize)]
-struct Duals {
-    alpha: Alpha,
-    sigma: Option<Sigma>,
-    updates: u64,
-}
-
-impl Sac {
-    /// Writes networks, targets, optimizer states and duals into `dir` (burnpack files and
-    /// `duals.json`).
-    pub(crate) fn save(&self, dir: &Path) -> Result<(), String> {
-        let err = |what: &str, e: &dyn std::fmt::Display| format!("saving {what}: {e}");
-        self.actor
-            .clone()
-            .save_file(dir.join("actor.bpk"))
-            .map_err(|e| err("actor", &e))?;
-        self.critic
-            .clone()
-            .save_file(dir.join("critic.bpk"))
-            .map_err(|e| err("critic", &e))?;
-        self.target
-            .clone()
-            .save_file(dir.join("critic_target.bpk"))
-            .map_err(|e| err("target", &e))?;
-        self.actor_optim
-            .save(dir.join("actor_optim.bpk"))
-            .map_err(|e| err("actor optimizer", &e))?;
-        self.critic_optim
-            .save(dir.join("critic_optim.bpk"))
-            .map_err(|e| err("critic optimizer", &e))?;
-        if let Some(s) = &self.safety {
-            s.critic
-                .clone()
-                .save_file(dir.join("cost_critic.bpk"))
-                .map_err(|e| err("cost critic", &e))?;
-            s.target
-                .clone()
-                .save_file(dir.join("cost_critic_target.bpk"))
-                .map_err(|e| err("cost target", &e))?;
-            s.optim
-                .save(dir.join("cost_critic_optim.bpk"))
-                .map_err(|e| err("cost optimizer", &e))?;
-        }
-        let duals = Duals {
-            alpha: self.alpha.clone(),
-            sigma: self.safety.as_ref().map(|s| s.sigma.clone()),
-            updates: self.updates,
-        };
-        let json = serde_json::to_vec_pretty(&duals).map_err(|e| err("duals", &e))?;
-        std::fs::write(dir.join("duals.json"), json).map_err(|e| err("duals", &e))
-    }
-
-    /// A learner restored from what [`Sac::save`] wrote.
-    pub(crate) fn load(
-        config: SacConfig,
-        dims: Dims,
-        device: &Device,
-        dir: &Path,
-    ) -> Result<Self, String> {
-        let err = |what: &str, e: &dyn std::fmt::Display| {
-            format!("loading {what} from {}: {e}", dir.display())
-        };
-        // The weights are overwritten by the checkpoint's, so the seed does not matter.
-        let mut sac = Self::new(config, dims, device, 0)?;
-        sac.actor = sac
-            .actor
-            .try_load_file(dir.join("actor.bpk"))
-            .map_err(|e| err("actor", &e))?;
-        sac.critic = sac
-            .critic
-            .try_load_file(dir.join("critic.bpk"))
-            .map_err(|e| err("critic", &e))?;
-        sac.target = sac
-            .target
-            .try_load_file(dir.join("critic_target.bpk"))
-            .map_err(|e| err("target", &e))?;
-        sac.actor_optim = sac
-            .actor_optim
-            .load(dir.join("actor_optim.bpk"))
-            .map_err(|e| err("actor optimizer", &e))?;
-        sac.critic_optim = sac
-            .critic_optim
-            .load(dir.join("critic_optim.bpk"))
-            .map_err(|e| err("critic optimizer", &e))?;
-        let json = std::fs::read(dir.join("duals.json")).map_err(|e| err("duals", &e))?;
-        let duals: Duals = serde_json::from_slice(&json).map_err(|e| err("duals", &e))?;
-        sac.alpha = duals.alpha;
-        sac.updates = duals.updates;
-        if let Some(s) = sac.safety.take() {
-            let sigma = duals
-                .sigma
-                .ok_or_else(|| err("sigma", &"missing for a constrained run"))?;
-            sac.safety = Some(Safety {
-                critic: s
-                    .critic
-                    .try_load_file(dir.join("cost_critic.bpk"))
-                    .map_err(|e| err("cost critic", &e))?,
-                target: s
-                    .target
-                    .try_load_file(dir.join("cost_critic_target.bpk"))
-                    .map_err(|e| err("cost target", &e))?,
-                optim: s
-                    .optim
-                    .load(dir.join("cost_critic_optim.bpk"))
-                    .map_err(|e| err("cost optimizer", &e))?,
-                sigma,
-                limit: s.limit,
-            });
-        }
-        Ok(sac)
-    }
 }
 
 /// The value of a one-element tensor.

@@ -13,9 +13,10 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint;
+use crate::error::{CheckpointError, ConfigError, SacError, UpdateError};
 use crate::events::{EpisodeRecord, EpochRecord, Event, Phase, Sink, Spread};
 use crate::replay::ReplayBuffer;
-use crate::sac::{Dims, Sac, SacConfig, UpdateError, UpdateStats};
+use crate::sac::{Dims, Sac, SacConfig, UpdateStats};
 
 /// The generator of the learner's noise and of replay sampling.
 pub type TrainRng = rand_pcg::Pcg64Mcg;
@@ -96,24 +97,44 @@ impl TrainConfig {
     /// Checks every setting and that the environment id and its parameters exist in
     /// `registry`, without building anything: what a server asks before it queues a job.
     pub fn check(&self, registry: &Registry) -> Result<(), TrainError> {
-        self.validate().map_err(TrainError::Config)?;
+        self.validate()?;
         registry.spec(&self.env)?.with_overrides(&self.env_params)?;
         Ok(())
     }
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ConfigError> {
         self.agent.validate()?;
-        if self.steps == 0 || self.epoch_length == 0 {
-            return Err("steps and epoch_length must be at least 1".into());
-        }
+        let at_least_one = |field, value: u64| {
+            if value == 0 {
+                Err(ConfigError::invalid(field, "must be at least 1"))
+            } else {
+                Ok(())
+            }
+        };
+        at_least_one("steps", self.steps)?;
+        at_least_one("epoch_length", self.epoch_length)?;
         if self.seq_length == Some(0) {
-            return Err("seq_length must be at least 1".into());
+            return Err(ConfigError::invalid("seq_length", "must be at least 1"));
         }
         if self.replay_capacity == Some(0) {
-            return Err("replay_capacity must be at least 1".into());
+            return Err(ConfigError::invalid(
+                "replay_capacity",
+                "must be at least 1",
+            ));
         }
         Ok(())
     }
+}
+
+/// A submitted run's configuration resolved: every default filled in, every setting and the
+/// environment id with its parameters checked against the standard registry, as a server asks
+/// before it queues a job (the shape of the server's `Resolver`). `Err` says what is wrong.
+pub fn resolve_config(config: serde_json::Value) -> Result<serde_json::Value, String> {
+    let config: TrainConfig = serde_json::from_value(config).map_err(|e| e.to_string())?;
+    config
+        .check(&Registry::standard())
+        .map_err(|e| e.to_string())?;
+    serde_json::to_value(&config).map_err(|e| e.to_string())
 }
 
 /// Why a run stopped early.
@@ -121,7 +142,10 @@ impl TrainConfig {
 pub enum TrainError {
     /// A setting is invalid.
     #[error("invalid configuration: {0}")]
-    Config(String),
+    Config(#[from] ConfigError),
+    /// The learner's threads could not be started.
+    #[error("cannot start the update's threads: {0}")]
+    Threads(rayon::ThreadPoolBuildError),
     /// The environment refused something.
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -133,7 +157,16 @@ pub enum TrainError {
     Io(#[from] std::io::Error),
     /// A checkpoint could not be written or read.
     #[error("checkpoint: {0}")]
-    Checkpoint(String),
+    Checkpoint(#[from] CheckpointError),
+}
+
+impl From<SacError> for TrainError {
+    fn from(e: SacError) -> Self {
+        match e {
+            SacError::Config(e) => Self::Config(e),
+            SacError::Threads(e) => Self::Threads(e),
+        }
+    }
 }
 
 /// Where a run stands: everything besides the networks and the replay buffer that a resumed
@@ -208,7 +241,7 @@ impl Trainer {
         device: &Device,
         dir: Option<&Path>,
     ) -> Result<Self, TrainError> {
-        config.validate().map_err(TrainError::Config)?;
+        config.validate()?;
         let spec = registry
             .spec(&config.env)?
             .with_overrides(&config.env_params)?;
@@ -223,15 +256,13 @@ impl Trainer {
         };
         let heuristic = match config.pretrain_policy {
             PretrainPolicy::Random => None,
-            PretrainPolicy::Heuristic => Some(env.heuristic().ok_or_else(|| {
-                TrainError::Config(format!(
-                    "{} has no heuristic controller for pre-training",
-                    spec.id
-                ))
-            })?),
+            PretrainPolicy::Heuristic => {
+                Some(env.heuristic().ok_or_else(|| ConfigError::NoHeuristic {
+                    env: spec.id.clone(),
+                })?)
+            }
         };
-        let sac = Sac::new(config.agent.clone(), dims, device, config.seed)
-            .map_err(TrainError::Config)?;
+        let sac = Sac::new(config.agent.clone(), dims, device, config.seed)?;
         Ok(Self {
             replay: ReplayBuffer::new(len, dims.obs, dims.action, config.replay_capacity),
             window: Window::new(len, dims.obs),
@@ -265,12 +296,7 @@ impl Trainer {
     pub fn resume(dir: &Path, registry: &Registry, device: &Device) -> Result<Self, TrainError> {
         let config = checkpoint::read_config(dir)?;
         let mut trainer = Self::new(config, registry, device, Some(dir))?;
-        let (sac, replay, progress) = checkpoint::load(
-            dir,
-            trainer.sac.config().clone(),
-            trainer.sac.dims(),
-            device,
-        )?;
+        let (sac, replay, progress) = checkpoint::load(dir, trainer.sac)?;
         trainer.sac = sac;
         trainer.replay = replay;
         trainer.progress = progress;
