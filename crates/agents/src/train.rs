@@ -584,3 +584,66 @@ impl Trainer {
         Ok(records)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+
+    #[test]
+    fn a_resolved_config_holds_every_default() {
+        let resolved = resolve_config(json!({"env": "POCanon16-v0", "seed": 3})).expect("valid");
+        assert_eq!(resolved["seed"], 3);
+        assert_eq!(resolved["agent"]["gamma"], 0.99);
+        assert_eq!(resolved["agent"]["encoder"]["kind"], "mlp");
+        let again = resolve_config(resolved.clone()).expect("still valid");
+        assert_eq!(again, resolved, "resolving twice changes nothing");
+    }
+
+    #[test]
+    fn a_refused_config_is_named_by_what_is_wrong_with_it() {
+        for (config, needle) in [
+            (json!({"env": "POCanon17-v0"}), "POCanon17-v0"),
+            (
+                json!({"agent": {"encoder": {"kind": "transformer"}}}),
+                "transformer",
+            ),
+            (json!({"agent": {"colour": 1}}), "colour"),
+            (json!({"steps": -5}), "-5"),
+            (json!({"agent": {"gamma": 1.5}}), "gamma must lie in [0, 1]"),
+            (
+                json!({"epoch_length": 0}),
+                "epoch_length must be at least 1",
+            ),
+            (
+                json!({"env_params": {"max_episode_steps": "long"}}),
+                "max_episode_steps",
+            ),
+        ] {
+            let err = resolve_config(config.clone()).expect_err("refused");
+            assert!(err.contains(needle), "{config}: {err} should name {needle}");
+        }
+    }
+
+    #[test]
+    fn an_invalid_setting_is_an_error_that_names_its_field() {
+        let mut config = TrainConfig::default();
+        config.agent.encoder.hidden = 0;
+        let err = config.check(&Registry::standard()).expect_err("refused");
+        assert!(
+            matches!(
+                &err,
+                TrainError::Config(ConfigError::Invalid {
+                    field: "encoder.hidden",
+                    ..
+                })
+            ),
+            "{err}"
+        );
+        assert_eq!(
+            err.to_string(),
+            "invalid configuration: encoder.hidden must be at least 1"
+        );
+    }
+}

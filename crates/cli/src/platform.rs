@@ -6,8 +6,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use polab_agents::resolve_config;
 use polab_api::{Client, ExecutionFilter, ExperimentSpec, Role};
-use polab_runner::{WorkerConfig, resolve_config};
+use polab_runner::WorkerConfig;
 use polab_server::{AppState, Settings, Store};
 use serde_json::json;
 use tokio::sync::watch;

@@ -108,7 +108,7 @@ async fn platform(lease: Duration) -> (TestServer, polab_server::testing::TestDa
         lease,
         ..Settings::default()
     };
-    let server = serve(&db.url, settings, Arc::new(polab_runner::resolve_config)).await;
+    let server = serve(&db.url, settings, Arc::new(polab_agents::resolve_config)).await;
     (server, db)
 }
 
@@ -291,7 +291,7 @@ async fn workers_ride_out_a_server_restart_and_nothing_is_lost() {
         lease: Duration::from_secs(2),
         ..Settings::default()
     };
-    let resolve = || Arc::new(polab_runner::resolve_config);
+    let resolve = || Arc::new(polab_agents::resolve_config);
     let first = serve(&db.url, settings(), resolve()).await;
     let (url, addr) = (first.url(), first.addr);
     let token = worker_token(&first).await;

@@ -28,16 +28,6 @@ pub const VERSION: &str = match option_env!("POLAB_VERSION") {
     None => env!("CARGO_PKG_VERSION"),
 };
 
-/// Resolves a job's training configuration: fills in every default and checks every setting
-/// and the environment id. The server's [`polab_server::Resolver`]-shaped check.
-pub fn resolve_config(config: Value) -> Result<Value, String> {
-    let config: TrainConfig = serde_json::from_value(config).map_err(|e| e.to_string())?;
-    config
-        .check(&Registry::standard())
-        .map_err(|e| e.to_string())?;
-    serde_json::to_value(&config).map_err(|e| e.to_string())
-}
-
 /// A worker's settings.
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {

@@ -110,7 +110,7 @@ fn add_scaled(acc: &mut [f32], a: f32, x: &[f32]) {
 /// The forward of [`FusedOps::wide_attention`] for a piece of rows. Every block of weights is
 /// kept transposed, a column of queries per key, so that each pass runs along the queries: the
 /// softmax's maxima and sums are then elementwise across columns, with no sum across lanes.
-/// (Row by row, at heads 3 wide, merging lanes took more time than multiplying: 1.7x slower.)
+/// (Row by row, at heads 3 wide, merging lanes took more time than multiplying.)
 struct AttentionRows<'a> {
     qkv: &'a [f32],
     len: usize,

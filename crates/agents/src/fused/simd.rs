@@ -4,7 +4,7 @@
 
 /// Runs `kernel` compiled for AVX2 and FMA where the CPU has them, else for the widest
 /// instruction set it has. The kernels' loops are shaped for eight lanes: under AVX-512 their
-/// windows of 40 left a slow remainder, and attention ran 10% slower.
+/// windows of 40 left a slow remainder, and attention ran slower.
 pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
     #[cfg(target_arch = "x86_64")]
     if let Some(simd) = pulp::x86::V3::try_new() {
