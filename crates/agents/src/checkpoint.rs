@@ -122,41 +122,21 @@ struct Part {
     file: &'static str,
 }
 
-const ACTOR: Part = Part {
-    name: "actor",
-    file: "actor.bpk",
-};
-const CRITIC: Part = Part {
-    name: "critic",
-    file: "critic.bpk",
-};
-const TARGET: Part = Part {
-    name: "target",
-    file: "critic_target.bpk",
-};
-const ACTOR_OPTIM: Part = Part {
-    name: "actor optimizer",
-    file: "actor_optim.bpk",
-};
-const CRITIC_OPTIM: Part = Part {
-    name: "critic optimizer",
-    file: "critic_optim.bpk",
-};
-const COST_CRITIC: Part = Part {
-    name: "cost critic",
-    file: "cost_critic.bpk",
-};
-const COST_TARGET: Part = Part {
-    name: "cost target",
-    file: "cost_critic_target.bpk",
-};
-const COST_OPTIM: Part = Part {
-    name: "cost optimizer",
-    file: "cost_critic_optim.bpk",
-};
+const ACTOR: Part = Part::new("actor", "actor.bpk");
+const CRITIC: Part = Part::new("critic", "critic.bpk");
+const TARGET: Part = Part::new("target", "critic_target.bpk");
+const ACTOR_OPTIM: Part = Part::new("actor optimizer", "actor_optim.bpk");
+const CRITIC_OPTIM: Part = Part::new("critic optimizer", "critic_optim.bpk");
+const COST_CRITIC: Part = Part::new("cost critic", "cost_critic.bpk");
+const COST_TARGET: Part = Part::new("cost target", "cost_critic_target.bpk");
+const COST_OPTIM: Part = Part::new("cost optimizer", "cost_critic_optim.bpk");
 const DUALS: &str = "duals.json";
 
 impl Part {
+    const fn new(name: &'static str, file: &'static str) -> Self {
+        Self { name, file }
+    }
+
     /// Runs `record` on this part's file in `dir`, naming the part in its error.
     fn record<T>(
         &self,

@@ -522,8 +522,8 @@ impl Sac {
                     Loss::of(losses::twin_td_loss(c1, c2, y.autodiff()), &safety.critic)
                 },
             }),
-            // The actor's loss, through frozen critics: their gradients flow to the action, not
-            // to their weights, and they see the features their own losses computed.
+            // The actor's loss (equation 5.9), through frozen critics: their gradients flow to the
+            // action, not to their weights, and they see the features their own losses computed.
             move |features: Later<'_, [Tensor<2>; 2]>, cost_features: Option<Later<'_, _>>| {
                 let sample = actor.sample(window.clone().autodiff(), actor_noise.autodiff());
                 let (q1, q2) = critic
