@@ -6,17 +6,23 @@ mod backend;
 mod checkpoint;
 pub mod duals;
 pub mod encoder;
+pub mod error;
 pub mod events;
 pub mod fused;
+mod losses;
 pub mod networks;
 pub mod replay;
 pub mod sac;
+mod schedule;
 mod target;
 pub mod train;
 
 pub use backend::{Backend, threads};
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
+pub use error::{CheckpointError, ConfigError, SacError, UpdateError};
 pub use events::{Event, FileSink, Sink, VecSink};
 pub use replay::{Batch, ReplayBuffer};
-pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateError, UpdateStats};
-pub use train::{PretrainPolicy, RunEnd, TrainConfig, TrainError, Trainer};
+pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateStats};
+pub use train::{
+    PretrainPolicy, ResolveError, RunEnd, TrainConfig, TrainError, Trainer, resolve_config,
+};
