@@ -369,6 +369,19 @@ async fn raw(
     (status, body)
 }
 
+/// `GET /api/vocabulary` without a token.
+async fn vocabulary(s: &TestServer) -> Value {
+    let (status, words) = raw(
+        reqwest::Method::GET,
+        format!("{}/api/vocabulary", s.url()),
+        None,
+        None,
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK);
+    words
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn bad_requests_are_4xx_with_a_json_error_and_write_nothing() {
     for dialect in DIALECTS {
@@ -592,14 +605,7 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
         );
 
         // Every sort key the vocabulary gives the page sorts, both ways; no other does.
-        let (status, words) = raw(
-            reqwest::Method::GET,
-            format!("{}/api/vocabulary", s.url()),
-            None,
-            None,
-        )
-        .await;
-        assert_eq!(status, StatusCode::OK);
+        let words = vocabulary(&s).await;
         let keys = words["sort_keys"].as_array().expect("sort keys");
         assert_eq!(keys.len(), polab_api::SORT_KEYS.len());
         for key in keys {
@@ -742,14 +748,8 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         s.worker.experiments().await.is_ok(),
         "any valid token may read"
     );
-    let (status, words) = raw(
-        reqwest::Method::GET,
-        format!("{}/api/vocabulary", s.url()),
-        None,
-        None,
-    )
-    .await;
-    assert_eq!(status, StatusCode::OK, "the vocabulary names no data: open");
+    // The vocabulary names no data: it is open.
+    let words = vocabulary(&s).await;
     let states: Vec<JobState> =
         serde_json::from_value(words["job_states"].clone()).expect("states");
     assert_eq!(states, JobState::ALL);
