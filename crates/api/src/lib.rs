@@ -12,9 +12,11 @@ use serde_json::{Map, Value};
 use utoipa::ToSchema;
 
 mod client;
+mod query;
 mod spec;
 
 pub use client::{Client, ClientError};
+pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
 pub use spec::{COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
 
 /// The header-free error body of every 4xx and 5xx answer.
@@ -42,7 +44,7 @@ pub struct ExperimentSpec {
     /// Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and the
     /// values it takes. Every combination becomes a job.
     #[serde(default)]
-    #[schema(value_type = BTreeMap<String, Vec<Object>>)]
+    #[schema(value_type = BTreeMap<String, Vec<Value>>)]
     pub grid: BTreeMap<String, Vec<Value>>,
     /// Seeds: each grid point runs once per seed.
     #[serde(default = "default_seeds")]
@@ -550,21 +552,24 @@ impl ExecutionFilter {
     /// Parses query pairs, naming the first that is not understood.
     pub fn from_query(pairs: &[(String, String)]) -> Result<Self, String> {
         let mut f = Self::default();
+        // Ids, offsets and limits are stored as 64-bit signed integers.
         let int = |k: &str, v: &str| {
-            v.parse::<u64>()
-                .map_err(|_| format!("query parameter `{k}` must be a non-negative integer"))
+            v.parse::<i64>()
+                .ok()
+                .filter(|n| *n >= 0)
+                .ok_or_else(|| format!("query parameter `{k}` must be a non-negative integer"))
         };
         for (k, v) in pairs {
             match k.as_str() {
-                "id" => f.id = Some(int(k, v)? as i64),
-                "experiment" => f.experiment = Some(int(k, v)? as i64),
+                "id" => f.id = Some(int(k, v)?),
+                "experiment" => f.experiment = Some(int(k, v)?),
                 "env" => f.env = Some(v.clone()),
                 "encoder" => f.encoder = Some(v.clone()),
                 "state" => f.state = Some(v.parse()?),
                 "tag" => f.tag = Some(v.clone()),
                 "sort" => f.sort = Some(v.clone()),
-                "limit" => f.limit = Some(int(k, v)?),
-                "offset" => f.offset = Some(int(k, v)?),
+                "limit" => f.limit = Some(int(k, v)? as u64),
+                "offset" => f.offset = Some(int(k, v)? as u64),
                 _ => match k.strip_prefix("param.") {
                     Some(path) if !path.is_empty() => {
                         f.params.push((path.to_owned(), report::query_value(v)));
@@ -654,6 +659,10 @@ pub struct GroupSeries {
     pub count: Vec<u64>,
 }
 
+/// The most buckets an aggregation may ask for: far more than any chart draws, and few enough
+/// that the store's arithmetic on them cannot overflow.
+pub const MAX_BUCKETS: u64 = 1_000_000;
+
 /// An aggregation: which series, on which x, grouped by which settings.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Aggregation {
@@ -695,9 +704,16 @@ impl Aggregation {
                 "x" => aggregation.x = v.parse()?,
                 "group_by" => aggregation.group_by = Some(split_paths(v)),
                 "buckets" => {
-                    aggregation.buckets = Some(v.parse().map_err(|_| {
-                        "query parameter `buckets` must be a positive integer".to_owned()
-                    })?);
+                    let buckets = v
+                        .parse()
+                        .ok()
+                        .filter(|b| (1..=MAX_BUCKETS).contains(b))
+                        .ok_or_else(|| {
+                            format!(
+                                "query parameter `buckets` must be an integer in [1, {MAX_BUCKETS}]"
+                            )
+                        })?;
+                    aggregation.buckets = Some(buckets);
                 }
                 _ => rest.push((k.clone(), v.clone())),
             }
