@@ -14,6 +14,7 @@ use utoipa::ToSchema;
 mod client;
 mod query;
 mod spec;
+mod whole;
 
 pub use client::{Client, ClientError};
 pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
@@ -31,7 +32,10 @@ pub struct ErrorBody {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
-    /// A name for people.
+    /// A name for people: not blank (some character outside `char::is_whitespace`).
+    #[schema(
+        pattern = r"[^\t\n\v\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+    )]
     pub name: String,
     /// Free labels to filter executions by.
     #[serde(default)]
@@ -44,16 +48,18 @@ pub struct ExperimentSpec {
     /// Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and the
     /// values it takes. Every combination becomes a job.
     #[serde(default)]
-    #[schema(value_type = BTreeMap<String, Vec<Value>>)]
+    #[schema(schema_with = spec::grid_schema)]
     pub grid: BTreeMap<String, Vec<Value>>,
-    /// Seeds: each grid point runs once per seed.
-    #[serde(default = "default_seeds")]
+    /// Seeds: each grid point runs once per seed; each at most once.
+    #[serde(default = "default_seeds", deserialize_with = "whole::many")]
+    #[schema(schema_with = spec::seeds_schema)]
     pub seeds: Vec<u64>,
     /// Higher runs first; equal priorities run in submission order.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "whole::one")]
     pub priority: i64,
     /// How many leases of a job may expire (a worker that vanished) before it fails.
-    #[serde(default = "default_max_attempts")]
+    #[serde(default = "default_max_attempts", deserialize_with = "whole::one")]
+    #[schema(minimum = 1, maximum = 4294967295_i64, format = Int64)]
     pub max_attempts: u32,
     /// Only workers running this image may take the jobs.
     #[serde(default)]
@@ -236,7 +242,10 @@ pub struct Job {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClaimRequest {
-    /// The worker's name, unique among the workers (host and slot, say).
+    /// The worker's name, unique among the workers (host and slot, say): not blank.
+    #[schema(
+        pattern = r"[^\t\n\v\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+    )]
     pub worker: String,
     /// The worker's code version (git commit).
     pub version: String,
@@ -273,6 +282,8 @@ pub struct ClaimResponse {
 #[serde(deny_unknown_fields)]
 pub struct Heartbeat {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
 }
 
@@ -290,10 +301,14 @@ pub struct HeartbeatResponse {
 #[serde(deny_unknown_fields)]
 pub struct Point {
     /// The series, such as `test/return` or `train/episode_return`.
+    #[schema(min_length = 1)]
     pub name: String,
     /// The position in its series (the epoch, or the episode number): a series holds each once.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(minimum = 0)]
     pub idx: i64,
     /// Environment steps when it was measured.
+    #[serde(deserialize_with = "whole::one")]
     pub step: i64,
     /// Seconds of training when it was measured.
     pub wall_time: f64,
@@ -307,15 +322,19 @@ pub struct Point {
 #[serde(deny_unknown_fields)]
 pub struct Batch {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
     /// The batch's number within the attempt.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(minimum = 0)]
     pub seq: i64,
     /// Metric values.
     #[serde(default)]
     pub points: Vec<Point>,
-    /// Run events (start, checkpoints, end) as JSON objects.
+    /// Run events (start, checkpoints, end): JSON objects from the runner, stored as sent.
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
+    #[schema(value_type = Vec<Value>)]
     pub events: Vec<Value>,
 }
 
@@ -345,6 +364,8 @@ pub enum Outcome {
 #[serde(deny_unknown_fields)]
 pub struct Finish {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
     /// How it ended.
     pub outcome: Outcome,
@@ -440,8 +461,8 @@ pub struct Series {
 pub struct RunEvent {
     /// The batch it came in.
     pub seq: i64,
-    /// The event.
-    #[schema(value_type = Object)]
+    /// The event, as the worker sent it.
+    #[schema(value_type = Value)]
     pub body: Value,
 }
 

@@ -16,10 +16,10 @@ use crate::{ExecutionState, XAxis};
 #[into_params(parameter_in = Query)]
 pub struct ExecutionQuery {
     /// Only this execution.
-    #[param(minimum = 0, maximum = 9223372036854775807)]
+    #[param(minimum = 0)]
     pub id: Option<i64>,
     /// Only this experiment's.
-    #[param(minimum = 0, maximum = 9223372036854775807)]
+    #[param(minimum = 0)]
     pub experiment: Option<i64>,
     /// Only this environment id.
     pub env: Option<String>,
@@ -36,7 +36,7 @@ pub struct ExecutionQuery {
     #[param(minimum = 0, maximum = 1000)]
     pub limit: Option<u64>,
     /// Results to skip.
-    #[param(minimum = 0, maximum = 9223372036854775807)]
+    #[param(minimum = 0)]
     pub offset: Option<u64>,
 }
 

@@ -1,6 +1,8 @@
 //! Expanding an experiment into its jobs: every combination of the grid, once per seed.
 
 use serde_json::{Map, Value};
+use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Schema, SchemaFormat, SchemaType};
+use utoipa::openapi::{KnownFormat, Type};
 
 use crate::ExperimentSpec;
 
@@ -41,6 +43,9 @@ impl ExperimentSpec {
         }
         if self.max_attempts == 0 {
             return Err("`max_attempts` must be at least 1".into());
+        }
+        if let Some(seed) = self.seeds.iter().find(|s| i64::try_from(**s).is_err()) {
+            return Err(format!("seed {seed} is out of range: seeds are below 2^63"));
         }
         let mut seen = std::collections::BTreeSet::new();
         if let Some(seed) = self.seeds.iter().find(|s| !seen.insert(**s)) {
@@ -205,4 +210,41 @@ mod tests {
             ]
         );
     }
+}
+
+/// The document's schema of [`ExperimentSpec::grid`]: dotted paths, each to a list of at least
+/// one value of any type.
+pub(crate) fn grid_schema() -> Schema {
+    let values = ArrayBuilder::new()
+        .items(ObjectBuilder::new().schema_type(SchemaType::AnyValue))
+        .min_items(Some(1));
+    let paths = ObjectBuilder::new()
+        .schema_type(Type::String)
+        .pattern(Some(r"^[^.]+(\.[^.]+)*$"));
+    ObjectBuilder::new()
+        .schema_type(Type::Object)
+        .additional_properties(Some(values))
+        .property_names(Some(paths))
+        .description(Some(
+            "Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and \
+             the values it takes. Every combination becomes a job.",
+        ))
+        .into()
+}
+
+/// The document's schema of [`ExperimentSpec::seeds`]: at least one, none twice, each a
+/// non-negative 64-bit integer.
+pub(crate) fn seeds_schema() -> Schema {
+    let seed = ObjectBuilder::new()
+        .schema_type(Type::Integer)
+        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Int64)))
+        .minimum(Some(0));
+    ArrayBuilder::new()
+        .items(seed)
+        .min_items(Some(1))
+        .unique_items(true)
+        .description(Some(
+            "Seeds: each grid point runs once per seed; each at most once.",
+        ))
+        .into()
 }

@@ -2,43 +2,21 @@
 
 use axum::Json;
 use axum::extract::{Query, State};
-use polab_api::{ErrorBody, Execution, ExecutionDetail, ExecutionFilter, Page, RunEvent, Series};
+use polab_api::{
+    Execution, ExecutionDetail, ExecutionFilter, ExecutionQuery, Page, RunEvent, Series,
+};
 use serde::Deserialize;
 use utoipa::IntoParams;
 
 use super::auth::Caller;
 use super::extract::{Answer, Id, Pairs, read_query, unprocessable};
+use super::responses::{ById, Failed, Queried, Read};
 use crate::AppState;
-
-/// The query of the executions list (documentation only: it is parsed as pairs, so that any
-/// `param.PATH` is accepted).
-#[derive(Deserialize, IntoParams)]
-#[allow(dead_code)]
-pub(super) struct ExecutionQuery {
-    /// Only this execution.
-    id: Option<i64>,
-    /// Only this experiment's.
-    experiment: Option<i64>,
-    /// Only this environment id.
-    env: Option<String>,
-    /// Only this encoder kind.
-    encoder: Option<String>,
-    /// Only this state.
-    state: Option<String>,
-    /// Only executions of experiments with this tag.
-    tag: Option<String>,
-    /// Sort key, `-` in front for descending: id, started_at, ended_at, env, encoder, seed,
-    /// state, attempt.
-    sort: Option<String>,
-    /// Page size, at most 1000.
-    limit: Option<u64>,
-    /// Results to skip.
-    offset: Option<u64>,
-}
 
 /// Executions, filtered (any hyperparameter as `param.PATH=VALUE`), sorted and paged.
 #[utoipa::path(get, path = "/api/executions", params(ExecutionQuery),
-    responses((status = 200, body = Page<Execution>), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = Page<Execution>), Queried, Read, Failed),
+    security((), ("token" = [])))]
 pub(super) async fn list_executions(
     State(state): State<AppState>,
     caller: Caller,
@@ -51,7 +29,7 @@ pub(super) async fn list_executions(
 
 /// One execution with its resolved configuration and its series.
 #[utoipa::path(get, path = "/api/executions/{id}", params(("id" = i64, Path)),
-    responses((status = 200, body = ExecutionDetail), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = ExecutionDetail), ById, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn get_execution(
     State(state): State<AppState>,
     caller: Caller,
@@ -62,6 +40,7 @@ pub(super) async fn get_execution(
 }
 
 #[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 pub(super) struct SeriesQuery {
     /// The series, such as `test/return`.
     name: String,
@@ -69,7 +48,7 @@ pub(super) struct SeriesQuery {
 
 /// One metric series of an execution, in full.
 #[utoipa::path(get, path = "/api/executions/{id}/series", params(("id" = i64, Path), SeriesQuery),
-    responses((status = 200, body = Series), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = Series), ById, Queried, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn execution_series(
     State(state): State<AppState>,
     caller: Caller,
@@ -83,7 +62,7 @@ pub(super) async fn execution_series(
 
 /// The run events of an execution: start, checkpoints, end.
 #[utoipa::path(get, path = "/api/executions/{id}/events", params(("id" = i64, Path)),
-    responses((status = 200, body = Vec<RunEvent>), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = Vec<RunEvent>), ById, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn execution_events(
     State(state): State<AppState>,
     caller: Caller,

@@ -2,16 +2,17 @@
 
 use axum::Json;
 use axum::extract::State;
-use polab_api::{ErrorBody, Experiment, ExperimentSpec, Job, Role};
+use polab_api::{Experiment, ExperimentSpec, Job, Role};
 
 use super::auth::Caller;
 use super::extract::{Answer, Body, Id};
+use super::responses::{Authenticated, ById, Failed, JsonBody, Read};
 use crate::AppState;
 
 /// Submits an experiment: its grid and seeds expand into queued jobs, each configuration
 /// checked first (nothing is stored unless all are valid).
 #[utoipa::path(post, path = "/api/experiments", request_body = ExperimentSpec,
-    responses((status = 200, body = Experiment), (status = 422, body = ErrorBody)),
+    responses((status = 200, body = Experiment), JsonBody, Authenticated, Failed),
     security(("token" = [])))]
 pub(super) async fn create_experiment(
     State(state): State<AppState>,
@@ -24,7 +25,8 @@ pub(super) async fn create_experiment(
 }
 
 /// Every experiment with its job counts.
-#[utoipa::path(get, path = "/api/experiments", responses((status = 200, body = Vec<Experiment>)))]
+#[utoipa::path(get, path = "/api/experiments",
+    responses((status = 200, body = Vec<Experiment>), Read, Failed), security((), ("token" = [])))]
 pub(super) async fn list_experiments(
     State(state): State<AppState>,
     caller: Caller,
@@ -35,7 +37,7 @@ pub(super) async fn list_experiments(
 
 /// One experiment with its job counts.
 #[utoipa::path(get, path = "/api/experiments/{id}", params(("id" = i64, Path)),
-    responses((status = 200, body = Experiment), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = Experiment), ById, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn get_experiment(
     State(state): State<AppState>,
     caller: Caller,
@@ -47,7 +49,7 @@ pub(super) async fn get_experiment(
 
 /// The jobs of an experiment.
 #[utoipa::path(get, path = "/api/experiments/{id}/jobs", params(("id" = i64, Path)),
-    responses((status = 200, body = Vec<Job>), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = Vec<Job>), ById, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn experiment_jobs(
     State(state): State<AppState>,
     caller: Caller,
@@ -59,7 +61,7 @@ pub(super) async fn experiment_jobs(
 
 /// Cancels an experiment: queued jobs at once, running ones at their next heartbeat.
 #[utoipa::path(post, path = "/api/experiments/{id}/cancel", params(("id" = i64, Path)),
-    responses((status = 200, body = Experiment), (status = 404, body = ErrorBody)),
+    responses((status = 200, body = Experiment), ById, Authenticated, Failed),
     security(("token" = [])))]
 pub(super) async fn cancel_experiment(
     State(state): State<AppState>,

@@ -3,18 +3,20 @@
 use axum::Json;
 use axum::extract::State;
 use polab_api::{
-    Batch, BatchResponse, ClaimRequest, ClaimResponse, ErrorBody, Finish, Heartbeat,
-    HeartbeatResponse, Job, Role,
+    Batch, BatchResponse, ClaimRequest, ClaimResponse, Finish, Heartbeat, HeartbeatResponse, Job,
+    Role,
 };
 
 use super::auth::Caller;
 use super::extract::{Answer, Body, Id};
+use super::responses::{Authenticated, ById, Failed, JsonBody, Leased};
 use crate::AppState;
 
 /// Leases the next job this worker may run: highest priority first, then oldest; jobs pinned to
 /// another image or version are left to their workers.
 #[utoipa::path(post, path = "/api/jobs/claim", request_body = ClaimRequest,
-    responses((status = 200, body = ClaimResponse)), security(("token" = [])))]
+    responses((status = 200, body = ClaimResponse), JsonBody, Authenticated, Failed),
+    security(("token" = [])))]
 pub(super) async fn claim(
     State(state): State<AppState>,
     caller: Caller,
@@ -29,7 +31,8 @@ pub(super) async fn claim(
 /// longer holds the job.
 #[utoipa::path(post, path = "/api/jobs/{id}/heartbeat", params(("id" = i64, Path)),
     request_body = Heartbeat,
-    responses((status = 200, body = HeartbeatResponse), (status = 409, body = ErrorBody)),
+    responses((status = 200, body = HeartbeatResponse), ById, JsonBody, Authenticated, Leased,
+        Failed),
     security(("token" = [])))]
 pub(super) async fn heartbeat(
     State(state): State<AppState>,
@@ -50,8 +53,8 @@ pub(super) async fn heartbeat(
 /// no longer holds the job.
 #[utoipa::path(post, path = "/api/jobs/{id}/batches", params(("id" = i64, Path)),
     request_body = Batch,
-    responses((status = 200, body = BatchResponse), (status = 409, body = ErrorBody),
-        (status = 422, body = ErrorBody)),
+    responses((status = 200, body = BatchResponse), ById, JsonBody, Authenticated, Leased,
+        Failed),
     security(("token" = [])))]
 pub(super) async fn upload(
     State(state): State<AppState>,
@@ -67,7 +70,7 @@ pub(super) async fn upload(
 /// Ends an attempt: succeeded, failed, released back to the queue, or cancelled.
 #[utoipa::path(post, path = "/api/jobs/{id}/finish", params(("id" = i64, Path)),
     request_body = Finish,
-    responses((status = 200, body = Job), (status = 409, body = ErrorBody)),
+    responses((status = 200, body = Job), ById, JsonBody, Authenticated, Leased, Failed),
     security(("token" = [])))]
 pub(super) async fn finish(
     State(state): State<AppState>,

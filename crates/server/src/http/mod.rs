@@ -13,6 +13,8 @@ use utoipa::{Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use polab_api::ErrorBody;
+
 use crate::AppState;
 
 mod auth;
@@ -22,6 +24,7 @@ mod experiments;
 mod extract;
 mod health;
 mod jobs;
+mod responses;
 mod results;
 mod tokens;
 
@@ -43,6 +46,7 @@ impl Modify for BearerToken {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "polab", description = "The experiment platform of polab: experiments, the job queue, workers' leases and metrics."),
+    components(schemas(ErrorBody)),
     modifiers(&BearerToken)
 )]
 struct ApiDoc;

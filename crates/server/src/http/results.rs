@@ -5,38 +5,21 @@ use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use polab_api::{
-    Aggregation, COST_LIMIT_PATH, Chart, ErrorBody, ExecutionFilter, Format, GroupSeries,
-    SummaryTable, TableRequest,
+    AggregateQuery, Aggregation, COST_LIMIT_PATH, Chart, ChartQuery, ExecutionFilter,
+    ExecutionQuery, Format, GroupSeries, SummaryTable, TableQuery, TableRequest,
 };
-use serde::Deserialize;
-use utoipa::IntoParams;
 
 use super::auth::Caller;
-use super::executions::ExecutionQuery;
 use super::extract::{Answer, Pairs, read_query, unprocessable};
+use super::responses::{Empty, Failed, Queried, Read};
 use crate::results::chart::Figure;
 use crate::results::table;
 use crate::{ApiError, AppState};
 
-/// The query of an aggregation (documentation only: it is parsed as pairs, with the
-/// executions list's filters beside it).
-#[derive(Deserialize, IntoParams)]
-#[allow(dead_code)]
-struct AggregateQuery {
-    /// The metric series, such as `test/return`.
-    metric: String,
-    /// x axis: step, index, wall_time or episode.
-    x: Option<String>,
-    /// Comma-separated setting paths to group by; absent: every varying setting but the seed.
-    group_by: Option<String>,
-    /// Downsample to at most this many buckets of x.
-    buckets: Option<u64>,
-}
-
 /// A metric aggregated over the filtered executions (any filter of `/api/executions`), per
 /// group of settings and per x: mean, sample std, min, max and count, computed in the store.
 #[utoipa::path(get, path = "/api/aggregate", params(AggregateQuery, ExecutionQuery),
-    responses((status = 200, body = Vec<GroupSeries>), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = Vec<GroupSeries>), Queried, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn aggregate(
     State(state): State<AppState>,
     caller: Caller,
@@ -68,30 +51,13 @@ fn rendered(format: Format, body: String) -> Response {
     ([(header::CONTENT_TYPE, format.media_type())], body).into_response()
 }
 
-/// The query of a chart beside its aggregation's and filter's (documentation only).
-#[derive(Deserialize, IntoParams)]
-#[allow(dead_code)]
-struct ChartQuery {
-    /// svg (default), tex (a standalone pgfplots figure) or csv.
-    format: Option<String>,
-    /// The band around each mean: std (default), minmax or none.
-    band: Option<String>,
-    /// Exponential moving average weight in [0, 1); 0 (default) draws the mean as it is.
-    smooth: Option<f64>,
-    /// Logarithmic x axis.
-    log_x: Option<bool>,
-    /// Logarithmic y axis.
-    log_y: Option<bool>,
-    /// The caption.
-    title: Option<String>,
-}
-
 /// A chart of a metric over the filtered executions, one line per group with its band
 /// (downsampled to 500 buckets unless `buckets` says otherwise); charts of a cost show the
 /// executions' cost limits as dashed lines.
 #[utoipa::path(get, path = "/api/chart", params(ChartQuery, AggregateQuery, ExecutionQuery),
-    responses((status = 200, content_type = "image/svg+xml", body = String),
-        (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+    responses((status = 200, content((String = "image/svg+xml"), (String = "application/x-tex"),
+        (String = "text/csv"))), Empty, Queried, Read, Failed),
+    security((), ("token" = [])))]
 pub(super) async fn chart(
     State(state): State<AppState>,
     caller: Caller,
@@ -129,24 +95,13 @@ pub(super) async fn chart(
     Ok(rendered(format, body))
 }
 
-/// The query of a summary table beside its filter's (documentation only).
-#[derive(Deserialize, IntoParams)]
-#[allow(dead_code)]
-struct TableQuery {
-    /// json (default), tex (a standalone booktabs table) or csv.
-    format: Option<String>,
-    /// Comma-separated setting paths to group by; absent: every varying setting but the seed.
-    group_by: Option<String>,
-    /// `baseline.PATH=VALUE`: the group the others are measured against, in percent.
-    #[param(rename = "baseline.PATH")]
-    baseline: Option<String>,
-}
-
 /// Final figures per group of the filtered executions, seeds collapsed (mean ± std): test
 /// return and cost, training return and cost, R, Z and wall time, optionally relative to a
 /// baseline group.
 #[utoipa::path(get, path = "/api/table", params(TableQuery, ExecutionQuery),
-    responses((status = 200, body = SummaryTable), (status = 422, body = ErrorBody)))]
+    responses((status = 200, content((SummaryTable = "application/json"),
+        (String = "application/x-tex"), (String = "text/csv"))), Queried, Read, Failed),
+    security((), ("token" = [])))]
 pub(super) async fn summary_table(
     State(state): State<AppState>,
     caller: Caller,
@@ -177,7 +132,7 @@ pub(super) async fn summary_table(
 
 /// The metric names that the filtered executions hold.
 #[utoipa::path(get, path = "/api/metrics", params(ExecutionQuery),
-    responses((status = 200, body = Vec<String>), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = Vec<String>), Queried, Read, Failed), security((), ("token" = [])))]
 pub(super) async fn metrics(
     State(state): State<AppState>,
     caller: Caller,

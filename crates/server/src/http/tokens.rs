@@ -2,15 +2,16 @@
 
 use axum::Json;
 use axum::extract::State;
-use polab_api::{ErrorBody, NewToken, Role, TokenRequest};
+use polab_api::{NewToken, Role, TokenRequest};
 
 use super::auth::Caller;
 use super::extract::{Answer, Body};
+use super::responses::{Authenticated, Failed, JsonBody};
 use crate::AppState;
 
 /// Creates an API token (admin only). Its secret is in this answer and nowhere else.
 #[utoipa::path(post, path = "/api/tokens", request_body = TokenRequest,
-    responses((status = 200, body = NewToken), (status = 403, body = ErrorBody)),
+    responses((status = 200, body = NewToken), JsonBody, Authenticated, Failed),
     security(("token" = [])))]
 pub(super) async fn create_token(
     State(state): State<AppState>,

@@ -1,0 +1,89 @@
+//! The OpenAPI document against what the handlers answer (scripts/schemathesis checks it over a
+//! live server; these are its cheap, always-run part).
+
+use serde_json::Value;
+
+fn document() -> Value {
+    serde_json::to_value(polab_server::openapi()).expect("the document is JSON")
+}
+
+/// Every operation of the document: its path, method and description.
+fn operations(doc: &Value) -> Vec<(String, String, Value)> {
+    let paths = doc["paths"].as_object().expect("paths");
+    paths
+        .iter()
+        .flat_map(|(path, item)| {
+            let item = item.as_object().expect("a path item");
+            item.iter()
+                .map(move |(method, op)| (path.clone(), method.clone(), op.clone()))
+        })
+        .collect()
+}
+
+#[test]
+fn every_operation_lists_the_errors_it_can_answer_each_with_the_error_body() {
+    let doc = document();
+    for (path, method, op) in operations(&doc) {
+        let responses = op["responses"].as_object().expect("responses");
+        let params = op["parameters"].as_array().cloned().unwrap_or_default();
+        let token_needed = op["security"]
+            .as_array()
+            .is_some_and(|s| !s.iter().any(|r| r.as_object().is_some_and(|r| r.is_empty())));
+        let mut needed = vec!["500"];
+        if path.contains('{') {
+            needed.extend(["400", "404"]);
+        }
+        if op.get("requestBody").is_some() {
+            needed.extend(["400", "413", "415", "422"]);
+        }
+        if params.iter().any(|p| p["in"] == "query") {
+            needed.extend(["400", "422"]);
+        }
+        if token_needed {
+            needed.extend(["401", "403"]);
+        } else if path != "/api/health" {
+            needed.push("401");
+        }
+        for status in needed {
+            assert!(
+                responses.contains_key(status),
+                "{method} {path} documents {status}"
+            );
+        }
+        for (status, response) in responses {
+            if status.starts_with('2') {
+                continue;
+            }
+            assert_eq!(
+                response["content"]["application/json"]["schema"]["$ref"],
+                "#/components/schemas/ErrorBody",
+                "{method} {path}: {status} answers an ErrorBody"
+            );
+        }
+    }
+}
+
+#[test]
+fn query_parameters_are_in_the_query_and_the_metric_is_required() {
+    let doc = document();
+    for (path, method, op) in operations(&doc) {
+        for param in op["parameters"].as_array().cloned().unwrap_or_default() {
+            let name = param["name"].as_str().expect("a name");
+            let place = if name == "id" { "path" } else { "query" };
+            assert_eq!(param["in"], place, "{method} {path}: `{name}` in the {place}");
+            let required = matches!(name, "id" | "metric") || path.ends_with("/series");
+            assert_eq!(
+                param["required"],
+                Value::Bool(required),
+                "{method} {path}: `{name}` required: {required}"
+            );
+        }
+    }
+    let limit = &doc["paths"]["/api/executions"]["get"]["parameters"]
+        .as_array()
+        .expect("parameters")
+        .iter()
+        .find(|p| p["name"] == "limit")
+        .expect("a limit")["schema"];
+    assert_eq!(limit["maximum"], 1000, "the page size's bound is stated");
+}
