@@ -26,9 +26,10 @@ fn every_operation_lists_the_errors_it_can_answer_each_with_the_error_body() {
     for (path, method, op) in operations(&doc) {
         let responses = op["responses"].as_object().expect("responses");
         let params = op["parameters"].as_array().cloned().unwrap_or_default();
-        let token_needed = op["security"]
-            .as_array()
-            .is_some_and(|s| !s.iter().any(|r| r.as_object().is_some_and(|r| r.is_empty())));
+        let token_needed = op["security"].as_array().is_some_and(|s| {
+            !s.iter()
+                .any(|r| r.as_object().is_some_and(|r| r.is_empty()))
+        });
         let mut needed = vec!["500"];
         if path.contains('{') {
             needed.extend(["400", "404"]);
@@ -70,7 +71,10 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
         for param in op["parameters"].as_array().cloned().unwrap_or_default() {
             let name = param["name"].as_str().expect("a name");
             let place = if name == "id" { "path" } else { "query" };
-            assert_eq!(param["in"], place, "{method} {path}: `{name}` in the {place}");
+            assert_eq!(
+                param["in"], place,
+                "{method} {path}: `{name}` in the {place}"
+            );
             let required = matches!(name, "id" | "metric") || path.ends_with("/series");
             assert_eq!(
                 param["required"],

@@ -3,7 +3,8 @@
 use axum::Json;
 use axum::extract::{Query, State};
 use polab_api::{
-    Execution, ExecutionDetail, ExecutionFilter, ExecutionQuery, Page, RunEvent, Series,
+    Execution, ExecutionDetail, ExecutionFilter, ExecutionId, ExecutionQuery, Page, RunEvent,
+    Series,
 };
 use serde::Deserialize;
 use utoipa::IntoParams;
@@ -33,7 +34,7 @@ pub(super) async fn list_executions(
 pub(super) async fn get_execution(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
 ) -> Answer<ExecutionDetail> {
     caller.may_read(&state)?;
     Ok(Json(state.store.execution(id).await?))
@@ -52,7 +53,7 @@ pub(super) struct SeriesQuery {
 pub(super) async fn execution_series(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
     query: Result<Query<SeriesQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Answer<Series> {
     caller.may_read(&state)?;
@@ -66,7 +67,7 @@ pub(super) async fn execution_series(
 pub(super) async fn execution_events(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExecutionId>,
 ) -> Answer<Vec<RunEvent>> {
     caller.may_read(&state)?;
     Ok(Json(state.store.events(id).await?))

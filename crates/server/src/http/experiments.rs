@@ -2,7 +2,7 @@
 
 use axum::Json;
 use axum::extract::State;
-use polab_api::{Experiment, ExperimentSpec, Job, Role};
+use polab_api::{Experiment, ExperimentId, ExperimentSpec, Job, Role};
 
 use super::auth::Caller;
 use super::extract::{Answer, Body, Id};
@@ -41,7 +41,7 @@ pub(super) async fn list_experiments(
 pub(super) async fn get_experiment(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Experiment> {
     caller.may_read(&state)?;
     Ok(Json(state.store.experiment(id).await?))
@@ -53,7 +53,7 @@ pub(super) async fn get_experiment(
 pub(super) async fn experiment_jobs(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Vec<Job>> {
     caller.may_read(&state)?;
     Ok(Json(state.store.jobs(id).await?))
@@ -66,7 +66,7 @@ pub(super) async fn experiment_jobs(
 pub(super) async fn cancel_experiment(
     State(state): State<AppState>,
     caller: Caller,
-    Id(id): Id<i64>,
+    Id(id): Id<ExperimentId>,
 ) -> Answer<Experiment> {
     caller.require(Role::Submitter)?;
     Ok(Json(state.store.cancel_experiment(id).await?))

@@ -4,7 +4,10 @@
 
 use std::time::Duration;
 
-use polab_api::{Claim, ClaimRequest, ExecutionState, Experiment, Finish, JobState, Outcome};
+use polab_api::{
+    Claim, ClaimRequest, ExecutionId, ExecutionState, Experiment, ExperimentId, Finish, JobId,
+    JobState, Outcome,
+};
 use sqlx::Row;
 
 use super::{Result, Store, StoreError, json, millis, now_ms, parse};
@@ -20,24 +23,26 @@ pub struct Expired {
 
 impl Store {
     /// Cancels an experiment: queued jobs at once, running ones at their next heartbeat.
-    pub async fn cancel_experiment(&self, id: i64) -> Result<Experiment> {
+    pub async fn cancel_experiment(&self, id: ExperimentId) -> Result<Experiment> {
         self.experiment(id).await?;
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', updated_at = $2 \
-             WHERE experiment_id = $1 AND state = 'queued'",
+            "UPDATE jobs SET state = $3, updated_at = $2 WHERE experiment_id = $1 AND state = $4",
         )
-        .bind(id)
+        .bind(id.0)
         .bind(now)
+        .bind(JobState::Cancelled.as_str())
+        .bind(JobState::Queued.as_str())
         .execute(&mut *tx)
         .await?;
         sqlx::query(
             "UPDATE jobs SET cancel_requested = 1, updated_at = $2 \
-             WHERE experiment_id = $1 AND state = 'running'",
+             WHERE experiment_id = $1 AND state = $3",
         )
-        .bind(id)
+        .bind(id.0)
         .bind(now)
+        .bind(JobState::Running.as_str())
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
@@ -51,16 +56,20 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         let rows = sqlx::query(
             "UPDATE jobs SET \
-               state = CASE WHEN cancel_requested = 1 THEN 'cancelled' \
-                            WHEN expired + 1 >= max_attempts THEN 'failed' ELSE 'queued' END, \
+               state = CASE WHEN cancel_requested = 1 THEN $2 \
+                            WHEN expired + 1 >= max_attempts THEN $3 ELSE $4 END, \
                error = CASE WHEN expired + 1 >= max_attempts AND cancel_requested = 0 \
                             THEN 'the lease expired ' || CAST(expired + 1 AS TEXT) || ' times' \
                             ELSE error END, \
                expired = expired + 1, worker = NULL, lease_until = NULL, updated_at = $1 \
-             WHERE state = 'running' AND lease_until < $1 \
+             WHERE state = $5 AND lease_until < $1 \
              RETURNING id, attempt, state",
         )
         .bind(now)
+        .bind(JobState::Cancelled.as_str())
+        .bind(JobState::Failed.as_str())
+        .bind(JobState::Queued.as_str())
+        .bind(JobState::Running.as_str())
         .fetch_all(&mut *tx)
         .await?;
         let mut expired = Expired::default();
@@ -71,13 +80,15 @@ impl Store {
                 _ => expired.requeued += 1,
             }
             sqlx::query(
-                "UPDATE executions SET state = 'lost', ended_at = $3, \
+                "UPDATE executions SET state = $4, ended_at = $3, \
                  error = 'the worker stopped renewing its lease' \
-                 WHERE job_id = $1 AND attempt = $2 AND state = 'running'",
+                 WHERE job_id = $1 AND attempt = $2 AND state = $5",
             )
             .bind(row.try_get::<i64, _>("id")?)
             .bind(row.try_get::<i64, _>("attempt")?)
             .bind(now)
+            .bind(ExecutionState::Lost.as_str())
+            .bind(ExecutionState::Running.as_str())
             .execute(&mut *tx)
             .await?;
         }
@@ -89,13 +100,14 @@ impl Store {
     /// to find it again rather than counting its own downtime against them.
     pub async fn renew_all_leases(&self, lease: Duration) -> Result<u64> {
         let until = now_ms() + millis(lease);
-        Ok(sqlx::query(
-            "UPDATE jobs SET lease_until = $1 WHERE state = 'running' AND lease_until < $1",
+        Ok(
+            sqlx::query("UPDATE jobs SET lease_until = $1 WHERE state = $2 AND lease_until < $1")
+                .bind(until)
+                .bind(JobState::Running.as_str())
+                .execute(&self.pool)
+                .await?
+                .rows_affected(),
         )
-        .bind(until)
-        .execute(&self.pool)
-        .await?
-        .rows_affected())
     }
 
     /// Leases the next job the worker may run (highest priority, then oldest), or none.
@@ -107,9 +119,9 @@ impl Store {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         let claim_sql = format!(
-            "UPDATE jobs SET state = 'running', attempt = attempt + 1, worker = $1, \
+            "UPDATE jobs SET state = $6, attempt = attempt + 1, worker = $1, \
                lease_until = $2, updated_at = $3 \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
+             WHERE id = (SELECT id FROM jobs WHERE state = $7 \
                  AND (pin_image IS NULL OR pin_image = $4) \
                  AND (pin_version IS NULL OR pin_version = $5) \
                  ORDER BY priority DESC, id LIMIT 1 {}) \
@@ -122,6 +134,8 @@ impl Store {
             .bind(now)
             .bind(request.image.clone())
             .bind(&request.version)
+            .bind(JobState::Running.as_str())
+            .bind(JobState::Queued.as_str())
             .fetch_optional(&mut *tx)
             .await?
         else {
@@ -132,7 +146,7 @@ impl Store {
         let execution_id: i64 = sqlx::query(
             "INSERT INTO executions (job_id, experiment_id, attempt, state, worker, version, \
              image, env, encoder, seed, started_at) \
-             VALUES ($1, $2, $3, 'running', $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+             VALUES ($1, $2, $3, $11, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
         )
         .bind(job_id)
         .bind(row.try_get::<i64, _>("experiment_id")?)
@@ -144,20 +158,21 @@ impl Store {
         .bind(row.try_get::<String, _>("encoder")?)
         .bind(row.try_get::<i64, _>("seed")?)
         .bind(now)
+        .bind(ExecutionState::Running.as_str())
         .fetch_one(&mut *tx)
         .await?
         .try_get("id")?;
         tx.commit().await?;
         Ok(Some(Claim {
-            job_id,
+            job_id: JobId(job_id),
             attempt: attempt as u32,
-            execution_id,
+            execution_id: ExecutionId(execution_id),
             config: json(&row.try_get::<String, _>("config")?)?,
             lease_seconds: lease.as_secs_f64(),
         }))
     }
 
-    fn fenced(job: i64, attempt: u32) -> StoreError {
+    fn fenced(job: JobId, attempt: u32) -> StoreError {
         StoreError::Fenced(format!(
             "job {job} is not running under attempt {attempt}: the lease expired, the job \
              ended, or another attempt holds it"
@@ -165,17 +180,18 @@ impl Store {
     }
 
     /// Renews the lease of `attempt`; says whether the job was cancelled.
-    pub async fn heartbeat(&self, job: i64, attempt: u32, lease: Duration) -> Result<bool> {
+    pub async fn heartbeat(&self, job: JobId, attempt: u32, lease: Duration) -> Result<bool> {
         let now = now_ms();
         let row = sqlx::query(
             "UPDATE jobs SET lease_until = $3 \
-             WHERE id = $1 AND attempt = $2 AND state = 'running' AND lease_until >= $4 \
+             WHERE id = $1 AND attempt = $2 AND state = $5 AND lease_until >= $4 \
              RETURNING cancel_requested",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(i64::from(attempt))
         .bind(now + millis(lease))
         .bind(now)
+        .bind(JobState::Running.as_str())
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| Self::fenced(job, attempt))?;
@@ -185,25 +201,27 @@ impl Store {
     /// The execution of the attempt that holds a live lease on the job.
     pub(super) async fn leased_execution(
         conn: &mut sqlx::AnyConnection,
-        job: i64,
+        job: JobId,
         attempt: u32,
-    ) -> Result<i64> {
+    ) -> Result<ExecutionId> {
         sqlx::query(
             "SELECT e.id FROM jobs j JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
-             WHERE j.id = $1 AND j.attempt = $2 AND j.state = 'running' AND j.lease_until >= $3",
+             WHERE j.id = $1 AND j.attempt = $2 AND j.state = $4 AND j.lease_until >= $3",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(i64::from(attempt))
         .bind(now_ms())
+        .bind(JobState::Running.as_str())
         .fetch_optional(&mut *conn)
         .await?
         .ok_or_else(|| Self::fenced(job, attempt))?
         .try_get("id")
+        .map(ExecutionId)
         .map_err(StoreError::from)
     }
 
     /// Ends an attempt.
-    pub async fn finish(&self, job: i64, finish: &Finish) -> Result<polab_api::Job> {
+    pub async fn finish(&self, job: JobId, finish: &Finish) -> Result<polab_api::Job> {
         let (job_state, execution_state) = match finish.outcome {
             Outcome::Succeeded => (JobState::Succeeded, ExecutionState::Succeeded),
             Outcome::Failed => (JobState::Failed, ExecutionState::Failed),
@@ -217,14 +235,14 @@ impl Store {
             "UPDATE jobs SET state = $2, error = $3, worker = NULL, lease_until = NULL, \
              updated_at = $4 WHERE id = $1",
         )
-        .bind(job)
+        .bind(job.0)
         .bind(job_state.as_str())
         .bind(finish.error.clone())
         .bind(now)
         .execute(&mut *tx)
         .await?;
         sqlx::query("UPDATE executions SET state = $2, error = $3, ended_at = $4 WHERE id = $1")
-            .bind(execution)
+            .bind(execution.0)
             .bind(execution_state.as_str())
             .bind(finish.error.clone())
             .bind(now)
