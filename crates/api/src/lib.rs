@@ -523,6 +523,21 @@ pub struct Health {
     pub database: String,
 }
 
+/// The keys executions sort by (`-` in front for descending).
+pub const SORT_KEYS: &[&str] = &[
+    "id",
+    "started_at",
+    "ended_at",
+    "env",
+    "encoder",
+    "seed",
+    "state",
+    "attempt",
+];
+
+/// The largest page of executions.
+pub const MAX_PAGE: u64 = 1000;
+
 /// Filters of the executions list, as query parameters. Hyperparameters filter as
 /// `param.PATH=VALUE` (for example `param.agent.cost_limit=20`), where VALUE is JSON or a bare
 /// string.
@@ -593,8 +608,22 @@ impl ExecutionFilter {
                 "encoder" => f.encoder = Some(v.clone()),
                 "state" => f.state = Some(v.parse()?),
                 "tag" => f.tag = Some(v.clone()),
-                "sort" => f.sort = Some(v.clone()),
-                "limit" => f.limit = Some(int(k, v)? as u64),
+                "sort" => {
+                    if !SORT_KEYS.contains(&v.strip_prefix('-').unwrap_or(v)) {
+                        return Err(format!(
+                            "cannot sort by `{v}`: by one of {}, `-` in front for descending",
+                            SORT_KEYS.join(", ")
+                        ));
+                    }
+                    f.sort = Some(v.clone());
+                }
+                "limit" => {
+                    let limit = int(k, v)? as u64;
+                    if limit > MAX_PAGE {
+                        return Err(format!("`limit` may be at most {MAX_PAGE}"));
+                    }
+                    f.limit = Some(limit);
+                }
                 "offset" => f.offset = Some(int(k, v)? as u64),
                 _ => match k.strip_prefix("param.") {
                     Some(path) if !path.is_empty() => {

@@ -26,10 +26,11 @@ pub struct ExecutionQuery {
     /// Only this encoder kind.
     pub encoder: Option<String>,
     /// Only this state.
+    #[param(inline)]
     pub state: Option<ExecutionState>,
     /// Only executions of experiments with this tag.
     pub tag: Option<String>,
-    /// Sort key, `-` in front for descending; `-id` when absent.
+    /// Sort key (one of `SORT_KEYS`), `-` in front for descending; `-id` when absent.
     #[param(pattern = "^-?(id|started_at|ended_at|env|encoder|seed|state|attempt)$")]
     pub sort: Option<String>,
     /// Page size; 100 when absent.
@@ -48,6 +49,7 @@ pub struct AggregateQuery {
     #[param(min_length = 1)]
     pub metric: String,
     /// The x axis; `step` when absent.
+    #[param(inline)]
     pub x: Option<XAxis>,
     /// Comma-separated setting paths to group by; empty: one group of all; absent: every
     /// varying setting but the seed.

@@ -89,5 +89,20 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
         .iter()
         .find(|p| p["name"] == "limit")
         .expect("a limit")["schema"];
-    assert_eq!(limit["maximum"], 1000, "the page size's bound is stated");
+    assert_eq!(
+        limit["maximum"],
+        polab_api::MAX_PAGE,
+        "the page size's bound is stated"
+    );
+    let sort = &doc["paths"]["/api/executions"]["get"]["parameters"]
+        .as_array()
+        .expect("parameters")
+        .iter()
+        .find(|p| p["name"] == "sort")
+        .expect("a sort")["schema"];
+    assert_eq!(
+        sort["pattern"],
+        format!("^-?({})$", polab_api::SORT_KEYS.join("|")),
+        "the sort keys are the store's"
+    );
 }

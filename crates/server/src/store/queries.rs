@@ -77,23 +77,15 @@ impl Store {
             Some(column) => (column, true),
             None => (sort, false),
         };
-        if ![
-            "id",
-            "started_at",
-            "ended_at",
-            "env",
-            "encoder",
-            "seed",
-            "state",
-            "attempt",
-        ]
-        .contains(&column)
-        {
+        if !polab_api::SORT_KEYS.contains(&column) {
             return Err(StoreError::Invalid(format!("cannot sort by `{column}`")));
         }
         let limit = filter.limit.unwrap_or(100);
-        if limit > 1000 {
-            return Err(StoreError::Invalid("`limit` may be at most 1000".into()));
+        if limit > polab_api::MAX_PAGE {
+            return Err(StoreError::Invalid(format!(
+                "`limit` may be at most {}",
+                polab_api::MAX_PAGE
+            )));
         }
         let direction = if descending { "DESC" } else { "ASC" };
         let mut count = Sql::new(self.dialect, "SELECT COUNT(*) AS n FROM executions e");
