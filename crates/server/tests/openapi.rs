@@ -70,12 +70,14 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
     for (path, method, op) in operations(&doc) {
         for param in op["parameters"].as_array().cloned().unwrap_or_default() {
             let name = param["name"].as_str().expect("a name");
-            let place = if name == "id" { "path" } else { "query" };
+            let in_path = path.contains(&format!("{{{name}}}"));
+            let place = if in_path { "path" } else { "query" };
             assert_eq!(
                 param["in"], place,
                 "{method} {path}: `{name}` in the {place}"
             );
-            let required = matches!(name, "id" | "metric") || path.ends_with("/series");
+            let required =
+                in_path || name == "metric" || (path.ends_with("/series") && name == "name");
             assert_eq!(
                 param["required"],
                 Value::Bool(required),
