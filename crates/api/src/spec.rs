@@ -141,6 +141,43 @@ pub fn flatten(config: &Value) -> Vec<(String, Value)> {
     out
 }
 
+/// The document's schema of [`ExperimentSpec::grid`]: dotted paths, each to a list of at least
+/// one value of any type.
+pub(crate) fn grid_schema() -> Schema {
+    let values = ArrayBuilder::new()
+        .items(ObjectBuilder::new().schema_type(SchemaType::AnyValue))
+        .min_items(Some(1));
+    let paths = ObjectBuilder::new()
+        .schema_type(Type::String)
+        .pattern(Some(r"^[^.]+(\.[^.]+)*$"));
+    ObjectBuilder::new()
+        .schema_type(Type::Object)
+        .additional_properties(Some(values))
+        .property_names(Some(paths))
+        .description(Some(
+            "Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and \
+             the values it takes. Every combination becomes a job.",
+        ))
+        .into()
+}
+
+/// The document's schema of [`ExperimentSpec::seeds`]: at least one, none twice, each a
+/// non-negative 64-bit integer.
+pub(crate) fn seeds_schema() -> Schema {
+    let seed = ObjectBuilder::new()
+        .schema_type(Type::Integer)
+        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Int64)))
+        .minimum(Some(0));
+    ArrayBuilder::new()
+        .items(seed)
+        .min_items(Some(1))
+        .unique_items(true)
+        .description(Some(
+            "Seeds: each grid point runs once per seed; each at most once.",
+        ))
+        .into()
+}
+
 #[cfg(test)]
 mod tests {
     use serde_json::json;
@@ -210,41 +247,4 @@ mod tests {
             ]
         );
     }
-}
-
-/// The document's schema of [`ExperimentSpec::grid`]: dotted paths, each to a list of at least
-/// one value of any type.
-pub(crate) fn grid_schema() -> Schema {
-    let values = ArrayBuilder::new()
-        .items(ObjectBuilder::new().schema_type(SchemaType::AnyValue))
-        .min_items(Some(1));
-    let paths = ObjectBuilder::new()
-        .schema_type(Type::String)
-        .pattern(Some(r"^[^.]+(\.[^.]+)*$"));
-    ObjectBuilder::new()
-        .schema_type(Type::Object)
-        .additional_properties(Some(values))
-        .property_names(Some(paths))
-        .description(Some(
-            "Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and \
-             the values it takes. Every combination becomes a job.",
-        ))
-        .into()
-}
-
-/// The document's schema of [`ExperimentSpec::seeds`]: at least one, none twice, each a
-/// non-negative 64-bit integer.
-pub(crate) fn seeds_schema() -> Schema {
-    let seed = ObjectBuilder::new()
-        .schema_type(Type::Integer)
-        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Int64)))
-        .minimum(Some(0));
-    ArrayBuilder::new()
-        .items(seed)
-        .min_items(Some(1))
-        .unique_items(true)
-        .description(Some(
-            "Seeds: each grid point runs once per seed; each at most once.",
-        ))
-        .into()
 }
