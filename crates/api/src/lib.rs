@@ -14,10 +14,13 @@ use utoipa::ToSchema;
 mod client;
 mod ids;
 pub mod metrics;
+mod query;
 mod spec;
+mod whole;
 
 pub use client::{Client, ClientError};
 pub use ids::{ExecutionId, ExperimentId, JobId, Token, TokenId};
+pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
 pub use spec::{COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
 
 /// The header-free error body of every 4xx and 5xx answer.
@@ -32,7 +35,10 @@ pub struct ErrorBody {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
-    /// A name for people.
+    /// A name for people: not blank (some character outside `char::is_whitespace`).
+    #[schema(
+        pattern = r"[^\t\n\v\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+    )]
     pub name: String,
     /// Free labels to filter executions by.
     #[serde(default)]
@@ -45,16 +51,18 @@ pub struct ExperimentSpec {
     /// Hyperparameters to vary: a dotted path into `config` (such as `agent.cost_limit`) and the
     /// values it takes. Every combination becomes a job.
     #[serde(default)]
-    #[schema(value_type = BTreeMap<String, Vec<Object>>)]
+    #[schema(schema_with = spec::grid_schema)]
     pub grid: BTreeMap<String, Vec<Value>>,
-    /// Seeds: each grid point runs once per seed.
-    #[serde(default = "default_seeds")]
+    /// Seeds: each grid point runs once per seed; each at most once.
+    #[serde(default = "default_seeds", deserialize_with = "whole::many")]
+    #[schema(schema_with = spec::seeds_schema)]
     pub seeds: Vec<u64>,
     /// Higher runs first; equal priorities run in submission order.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "whole::one")]
     pub priority: i64,
     /// How many leases of a job may expire (a worker that vanished) before it fails.
-    #[serde(default = "default_max_attempts")]
+    #[serde(default = "default_max_attempts", deserialize_with = "whole::one")]
+    #[schema(minimum = 1, maximum = 4294967295_i64, format = Int64)]
     pub max_attempts: u32,
     /// Only workers running this image may take the jobs.
     #[serde(default)]
@@ -240,7 +248,10 @@ pub struct Job {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClaimRequest {
-    /// The worker's name, unique among the workers (host and slot, say).
+    /// The worker's name, unique among the workers (host and slot, say): not blank.
+    #[schema(
+        pattern = r"[^\t\n\v\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+    )]
     pub worker: String,
     /// The worker's code version (git commit).
     pub version: String,
@@ -277,6 +288,8 @@ pub struct ClaimResponse {
 #[serde(deny_unknown_fields)]
 pub struct Heartbeat {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
 }
 
@@ -294,10 +307,14 @@ pub struct HeartbeatResponse {
 #[serde(deny_unknown_fields)]
 pub struct Point {
     /// The series, such as `test/return` or `train/episode_return`.
+    #[schema(min_length = 1)]
     pub name: String,
     /// The position in its series (the epoch, or the episode number): a series holds each once.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(minimum = 0)]
     pub idx: i64,
     /// Environment steps when it was measured.
+    #[serde(deserialize_with = "whole::one")]
     pub step: i64,
     /// Seconds of training when it was measured.
     pub wall_time: f64,
@@ -311,15 +328,19 @@ pub struct Point {
 #[serde(deny_unknown_fields)]
 pub struct Batch {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
     /// The batch's number within the attempt.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(minimum = 0)]
     pub seq: i64,
     /// Metric values.
     #[serde(default)]
     pub points: Vec<Point>,
-    /// Run events (start, checkpoints, end) as JSON objects.
+    /// Run events (start, checkpoints, end): JSON objects from the runner, stored as sent.
     #[serde(default)]
-    #[schema(value_type = Vec<Object>)]
+    #[schema(value_type = Vec<Value>)]
     pub events: Vec<Value>,
 }
 
@@ -349,6 +370,8 @@ pub enum Outcome {
 #[serde(deny_unknown_fields)]
 pub struct Finish {
     /// The attempt the worker holds.
+    #[serde(deserialize_with = "whole::one")]
+    #[schema(maximum = 4294967295_i64, format = Int64)]
     pub attempt: u32,
     /// How it ended.
     pub outcome: Outcome,
@@ -444,8 +467,8 @@ pub struct Series {
 pub struct RunEvent {
     /// The batch it came in.
     pub seq: i64,
-    /// The event.
-    #[schema(value_type = Object)]
+    /// The event, as the worker sent it.
+    #[schema(value_type = Value)]
     pub body: Value,
 }
 
@@ -501,6 +524,21 @@ pub struct Health {
     pub database: String,
 }
 
+/// The keys executions sort by (`-` in front for descending).
+pub const SORT_KEYS: &[&str] = &[
+    "id",
+    "started_at",
+    "ended_at",
+    "env",
+    "encoder",
+    "seed",
+    "state",
+    "attempt",
+];
+
+/// The largest page of executions.
+pub const MAX_PAGE: u64 = 1000;
+
 /// Filters of the executions list, as query parameters. Hyperparameters filter as
 /// `param.PATH=VALUE` (for example `param.agent.cost_limit=20`), where VALUE is JSON or a bare
 /// string.
@@ -528,18 +566,6 @@ pub struct ExecutionFilter {
     pub offset: Option<u64>,
 }
 
-/// The keys executions sort by (`ExecutionFilter::sort`).
-pub const SORT_KEYS: [&str; 8] = [
-    "id",
-    "started_at",
-    "ended_at",
-    "env",
-    "encoder",
-    "seed",
-    "state",
-    "attempt",
-];
-
 /// The words of the API that a client lists for people: states, sort keys and the metrics
 /// polab's runner records (`GET /api/vocabulary`), so that the web page names none of them
 /// itself.
@@ -550,7 +576,7 @@ pub struct Vocabulary {
     /// Every execution state.
     pub execution_states: &'static [ExecutionState],
     /// The keys executions sort by.
-    pub sort_keys: [&'static str; 8],
+    pub sort_keys: &'static [&'static str],
     /// Every metric polab's runner records.
     pub metrics: [metrics::Metric; 27],
     /// The metrics an execution's overview shows first, of those it has.
@@ -595,21 +621,38 @@ impl ExecutionFilter {
     /// Parses query pairs, naming the first that is not understood.
     pub fn from_query(pairs: &[(String, String)]) -> Result<Self, String> {
         let mut f = Self::default();
+        // Ids, offsets and limits are stored as 64-bit signed integers.
         let int = |k: &str, v: &str| {
-            v.parse::<u64>()
-                .map_err(|_| format!("query parameter `{k}` must be a non-negative integer"))
+            v.parse::<i64>()
+                .ok()
+                .filter(|n| *n >= 0)
+                .ok_or_else(|| format!("query parameter `{k}` must be a non-negative integer"))
         };
         for (k, v) in pairs {
             match k.as_str() {
-                "id" => f.id = Some(ExecutionId(int(k, v)? as i64)),
-                "experiment" => f.experiment = Some(ExperimentId(int(k, v)? as i64)),
+                "id" => f.id = Some(ExecutionId(int(k, v)?)),
+                "experiment" => f.experiment = Some(ExperimentId(int(k, v)?)),
                 "env" => f.env = Some(v.clone()),
                 "encoder" => f.encoder = Some(v.clone()),
                 "state" => f.state = Some(v.parse()?),
                 "tag" => f.tag = Some(v.clone()),
-                "sort" => f.sort = Some(v.clone()),
-                "limit" => f.limit = Some(int(k, v)?),
-                "offset" => f.offset = Some(int(k, v)?),
+                "sort" => {
+                    if !SORT_KEYS.contains(&v.strip_prefix('-').unwrap_or(v)) {
+                        return Err(format!(
+                            "cannot sort by `{v}`: by one of {}, `-` in front for descending",
+                            SORT_KEYS.join(", ")
+                        ));
+                    }
+                    f.sort = Some(v.clone());
+                }
+                "limit" => {
+                    let limit = int(k, v)? as u64;
+                    if limit > MAX_PAGE {
+                        return Err(format!("`limit` may be at most {MAX_PAGE}"));
+                    }
+                    f.limit = Some(limit);
+                }
+                "offset" => f.offset = Some(int(k, v)? as u64),
                 _ => match k.strip_prefix("param.") {
                     Some(path) if !path.is_empty() => {
                         f.params.push((path.to_owned(), report::query_value(v)));
@@ -699,6 +742,10 @@ pub struct GroupSeries {
     pub count: Vec<u64>,
 }
 
+/// The most buckets an aggregation may ask for: far more than any chart draws, and few enough
+/// that the store's arithmetic on them cannot overflow.
+pub const MAX_BUCKETS: u64 = 1_000_000;
+
 /// An aggregation: which series, on which x, grouped by which settings.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Aggregation {
@@ -740,9 +787,16 @@ impl Aggregation {
                 "x" => aggregation.x = v.parse()?,
                 "group_by" => aggregation.group_by = Some(split_paths(v)),
                 "buckets" => {
-                    aggregation.buckets = Some(v.parse().map_err(|_| {
-                        "query parameter `buckets` must be a positive integer".to_owned()
-                    })?);
+                    let buckets = v
+                        .parse()
+                        .ok()
+                        .filter(|b| (1..=MAX_BUCKETS).contains(b))
+                        .ok_or_else(|| {
+                            format!(
+                                "query parameter `buckets` must be an integer in [1, {MAX_BUCKETS}]"
+                            )
+                        })?;
+                    aggregation.buckets = Some(buckets);
                 }
                 _ => rest.push((k.clone(), v.clone())),
             }
