@@ -42,7 +42,8 @@ fn every_operation_lists_the_errors_it_can_answer_each_with_the_error_body() {
         }
         if token_needed {
             needed.extend(["401", "403"]);
-        } else if path != "/api/health" {
+        } else if !matches!(path.as_str(), "/api/health" | "/api/vocabulary") {
+            // A read takes an optional token; a bad one is refused. These two read no token.
             needed.push("401");
         }
         for status in needed {
