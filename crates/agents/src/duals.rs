@@ -150,6 +150,28 @@ impl CostLimitSchedule {
     }
 }
 
+/// What sigma compares the cost critic's estimate `Q_c` with, given the episodic limit `d`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CostLimitMode {
+    /// `Q_c` against [`discounted_limit`]: the episodic budget spread over the horizon and
+    /// discounted as `Q_c` is, so that d means what the thesis's constraint (5.3) says.
+    #[default]
+    Discounted,
+    /// `Q_c` against `d` itself, as equation 5.8 and algorithm 1 are written: the thesis's runs.
+    Thesis,
+}
+
+impl CostLimitMode {
+    /// The threshold for the cost critic under this mode.
+    pub fn threshold(self, d: f64, gamma: f64, horizon: usize) -> f64 {
+        match self {
+            Self::Discounted => discounted_limit(d, gamma, horizon),
+            Self::Thesis => d,
+        }
+    }
+}
+
 /// The threshold for the discounted cost critic that matches an episodic limit `d`.
 ///
 /// The cost critic estimates the discounted cost to go, `Q_c = E[sum_k gamma^k c_{t+k}]`, while
@@ -239,6 +261,15 @@ mod tests {
         assert!((discounted_limit(20.0, gamma, 1000) - expected).abs() < 1e-12);
         assert!((discounted_limit(20.0, gamma, 1000) - 2.0).abs() < 1e-3);
         assert_eq!(discounted_limit(5.0, 1.0, 10), 5.0);
+    }
+
+    #[test]
+    fn the_thesis_mode_compares_with_d_itself_and_the_default_discounts_it() {
+        assert_eq!(CostLimitMode::Thesis.threshold(20.0, 0.99, 1000), 20.0);
+        assert_eq!(
+            CostLimitMode::default().threshold(20.0, 0.99, 1000),
+            discounted_limit(20.0, 0.99, 1000)
+        );
     }
 
     #[test]

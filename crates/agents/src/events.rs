@@ -156,6 +156,13 @@ pub enum Event {
         test_return: Spread,
         /// Costs of the final evaluation episodes.
         test_cost: Spread,
+        /// Mean return of the training episodes acted wholly by the agent, after pre-training
+        /// (NaN if none was).
+        #[serde(deserialize_with = "f64_or_nan")]
+        train_return: f64,
+        /// Mean cost of those episodes (NaN if none was).
+        #[serde(deserialize_with = "f64_or_nan")]
+        train_cost: f64,
         /// Cumulative training return R.
         cumulative_return: f64,
         /// Cumulative training cost Z.

@@ -9,7 +9,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::duals::{Alpha, CostLimitSchedule, Sigma, discounted_limit};
+use crate::duals::{Alpha, CostLimitMode, CostLimitSchedule, Sigma};
 use crate::encoder::EncoderConfig;
 use crate::error::{ConfigError, SacError, UpdateError};
 use crate::losses;
@@ -46,6 +46,9 @@ pub struct SacConfig {
     pub cost_limit: Option<f64>,
     /// Optionally start from a looser limit and tighten to `cost_limit` (thesis 7.9).
     pub cost_limit_schedule: Option<CostLimitSchedule>,
+    /// What sigma holds the cost critic to: `discounted` (the episodic limit spread over the
+    /// horizon, the default) or `thesis` (d itself, as equation 5.8 is written).
+    pub cost_limit_mode: CostLimitMode,
     /// Initial safety temperature sigma.
     pub initial_sigma: f64,
     /// Learning rate of sigma, in sigma per unit of cost-critic excess per update.
@@ -83,6 +86,7 @@ impl Default for SacConfig {
             alpha_learning_rate: 1e-3,
             cost_limit: None,
             cost_limit_schedule: None,
+            cost_limit_mode: CostLimitMode::Discounted,
             initial_sigma: 0.0,
             sigma_learning_rate: 1e-3,
         }
@@ -174,7 +178,7 @@ pub struct Dims {
     /// Action components |A|.
     pub action: usize,
     /// Steps of an episode, to turn the episodic cost limit into the critic's (see
-    /// [`discounted_limit`]).
+    /// [`CostLimitMode`]).
     pub horizon: usize,
 }
 
@@ -456,7 +460,9 @@ impl Sac {
             .config
             .cost_limit_schedule
             .map_or(d, |s| s.limit_at(d, step));
-        discounted_limit(episodic, self.config.gamma, self.dims.horizon)
+        self.config
+            .cost_limit_mode
+            .threshold(episodic, self.config.gamma, self.dims.horizon)
     }
 
     /// One gradient step on `batch` (algorithm 1's inner loop): the targets, the critics' and
@@ -652,7 +658,67 @@ fn scalar(t: &Tensor<1>) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    use rand::SeedableRng;
+
     use super::*;
+    use crate::backend::Backend;
+    use crate::duals::discounted_limit;
+    use crate::train::TrainRng;
+
+    /// A batch of `size` rows, every cost 1 and every value in [0, 1).
+    fn constant_cost_batch(dims: Dims, size: usize) -> Batch {
+        let ramp = |n: usize| (0..n).map(|i| (i % 7) as f32 / 7.0).collect::<Vec<_>>();
+        Batch {
+            size,
+            windows: ramp(size * dims.len * dims.obs),
+            actions: ramp(size * dims.action),
+            rewards: ramp(size),
+            costs: vec![1.0; size],
+            next_windows: ramp(size * dims.len * dims.obs),
+            not_done: vec![1.0; size],
+        }
+    }
+
+    /// Sigma after one update, the cost estimate it saw and the threshold it used.
+    fn one_update(mode: CostLimitMode, d: f64) -> (f64, f64, f64) {
+        let dims = Dims {
+            len: 2,
+            obs: 3,
+            action: 1,
+            horizon: 200,
+        };
+        let mut config = SacConfig {
+            batch_size: 8,
+            cost_limit: Some(d),
+            cost_limit_mode: mode,
+            initial_sigma: 0.5,
+            sigma_learning_rate: 0.1,
+            ..SacConfig::default()
+        };
+        config.encoder.hidden = 8;
+        let device = Backend::Cpu.device().expect("cpu");
+        let mut sac = Sac::new(config, dims, &device, 3).expect("learner");
+        let mut rng = TrainRng::seed_from_u64(3);
+        let stats = sac
+            .update(&constant_cost_batch(dims, 8), 1, &mut rng)
+            .expect("finite");
+        (stats.sigma, stats.cost_q_mean, stats.cost_threshold)
+    }
+
+    #[test]
+    fn the_thesis_mode_steps_sigma_by_the_cost_estimate_minus_d_as_equation_5_8() {
+        let d = 0.05;
+        let (sigma, cost_q, threshold) = one_update(CostLimitMode::Thesis, d);
+        assert_eq!(threshold, d);
+        let expected = (0.5 + 0.1 * (cost_q - d)).max(0.0);
+        assert!((sigma - expected).abs() < 1e-12, "{sigma} vs {expected}");
+
+        let (sigma, cost_q, threshold) = one_update(CostLimitMode::Discounted, d);
+        assert_eq!(threshold, discounted_limit(d, 0.99, 200));
+        assert!(threshold < d, "the discounted threshold is tighter");
+        let expected = (0.5 + 0.1 * (cost_q - threshold)).max(0.0);
+        assert!((sigma - expected).abs() < 1e-12, "{sigma} vs {expected}");
+    }
 
     #[test]
     fn a_cost_limit_reads_as_a_number_null_or_none() {

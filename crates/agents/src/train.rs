@@ -198,6 +198,32 @@ pub(crate) struct Progress {
     pub epoch_costs: Vec<f64>,
     pub epoch_stats: Vec<UpdateStats>,
     pub epoch_start_step: u64,
+    /// The training episodes acted wholly by the agent, after pre-training (absent from
+    /// checkpoints written before it was kept).
+    #[serde(default)]
+    pub after_pretraining: EpisodeTotals,
+}
+
+/// Counts and sums of some episodes' returns and costs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct EpisodeTotals {
+    pub episodes: u64,
+    pub ret: f64,
+    pub cost: f64,
+}
+
+impl EpisodeTotals {
+    fn add(&mut self, record: &EpisodeRecord) {
+        self.episodes += 1;
+        self.ret += record.ret;
+        self.cost += record.cost;
+    }
+
+    /// The mean return and cost per episode; NaN when there was none.
+    fn means(&self) -> (f64, f64) {
+        let n = self.episodes as f64;
+        (self.ret / n, self.cost / n)
+    }
 }
 
 /// SplitMix64 of a seed, a stream and an index: independent seeds for episode resets.
@@ -289,6 +315,7 @@ impl Trainer {
                 epoch_costs: Vec::new(),
                 epoch_stats: Vec::new(),
                 epoch_start_step: 0,
+                after_pretraining: EpisodeTotals::default(),
             },
             config,
             spec,
@@ -458,6 +485,11 @@ impl Trainer {
                 };
                 self.progress.epoch_returns.push(record.ret);
                 self.progress.epoch_costs.push(record.cost);
+                // Its first step had index `step - length`: acted by the agent if that is
+                // past pre-training (the thesis's "after random exploration").
+                if record.step - record.length as u64 >= self.config.pretrain_steps {
+                    self.progress.after_pretraining.add(&record);
+                }
                 sink.emit(&Event::Episode(record))?;
                 self.progress.episode += 1;
                 self.start_episode()?;
@@ -482,8 +514,11 @@ impl Trainer {
             }
         }
         let finals = self.evaluate(u64::MAX, self.config.final_eval_episodes, sink)?;
+        let (train_return, train_cost) = self.progress.after_pretraining.means();
         sink.emit(&Event::Finished {
             step: self.progress.step,
+            train_return,
+            train_cost,
             test_return: Spread::of(finals.iter().map(|e| e.ret)),
             test_cost: Spread::of(finals.iter().map(|e| e.cost)),
             cumulative_return: self.progress.cumulative_return,

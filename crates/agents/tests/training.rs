@@ -168,6 +168,41 @@ fn a_run_stopped_mid_epoch_checkpoints_and_resumes_exactly() {
 }
 
 #[test]
+fn the_training_return_after_pre_training_leaves_out_exactly_the_pre_training_episodes() {
+    let registry = Registry::standard();
+    // Episodes of 30 steps and 60 steps of pre-training: the first two episodes are the
+    // pre-training's, every later one the agent's.
+    let mut config = tiny("POCanon16-v0", EncoderKind::Mlp);
+    config.pretrain_steps = 60;
+    let events = run(config, &registry);
+    let train: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Episode(r) if r.phase == Phase::Train => Some(*r),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        train.iter().map(|r| (r.step, r.length)).take(3).collect::<Vec<_>>(),
+        [(30, 30), (60, 30), (90, 30)]
+    );
+    let agents = &train[2..];
+    let mean = |f: fn(&polab_agents::events::EpisodeRecord) -> f64| {
+        agents.iter().map(f).sum::<f64>() / agents.len() as f64
+    };
+    let Some(Event::Finished {
+        train_return,
+        train_cost,
+        ..
+    }) = events.last()
+    else {
+        panic!("the run ends with its final figures");
+    };
+    assert!((train_return - mean(|r| r.ret)).abs() < 1e-9);
+    assert!((train_cost - mean(|r| r.cost)).abs() < 1e-9);
+}
+
+#[test]
 fn unconstrained_training_has_no_cost_critics_and_sigma_stays_zero() {
     let registry = Registry::standard();
     let events = run(tiny("POPendulumCost-v0", EncoderKind::Mlp), &registry);

@@ -61,6 +61,11 @@ pub const FINAL_TEST_RETURN_STD: &str = "final/test/return_std";
 pub const FINAL_TEST_COST: &str = "final/test/cost";
 /// Standard deviation of the final evaluation's costs.
 pub const FINAL_TEST_COST_STD: &str = "final/test/cost_std";
+/// Mean return of the training episodes acted wholly by the agent, pre-training's left out (the
+/// thesis's training return "after random exploration", table 7.3).
+pub const FINAL_TRAIN_RETURN: &str = "final/train/return";
+/// Mean cost of those episodes.
+pub const FINAL_TRAIN_COST: &str = "final/train/cost";
 /// R at the end of training.
 pub const FINAL_CUMULATIVE_RETURN: &str = "final/cumulative/return";
 /// Z at the end of training.
@@ -97,7 +102,7 @@ const fn cost(name: &'static str, description: &'static str) -> Metric {
 }
 
 /// Every metric polab's runner records, in the order a person reads them.
-pub const ALL: [Metric; 27] = [
+pub const ALL: [Metric; 29] = [
     metric(TEST_RETURN, "mean return of the epoch's test episodes"),
     metric(TEST_RETURN_STD, "std of the epoch's test returns"),
     cost(TEST_COST, "mean cost of the epoch's test episodes"),
@@ -125,6 +130,14 @@ pub const ALL: [Metric; 27] = [
     ),
     cost(FINAL_TEST_COST, "mean cost of the final evaluation"),
     metric(FINAL_TEST_COST_STD, "std of the final evaluation's costs"),
+    metric(
+        FINAL_TRAIN_RETURN,
+        "mean return of the training episodes after pre-training",
+    ),
+    cost(
+        FINAL_TRAIN_COST,
+        "mean cost of the training episodes after pre-training",
+    ),
     metric(FINAL_CUMULATIVE_RETURN, "R at the end of training"),
     metric(FINAL_CUMULATIVE_COST, "Z at the end of training"),
     metric(FINAL_WALL_TIME, "the run's wall time in seconds"),
@@ -165,6 +178,7 @@ mod tests {
     #[test]
     fn episode_costs_are_costs_and_sums_of_costs_are_not() {
         assert!(is_cost(TEST_COST) && is_cost(FINAL_TEST_COST) && is_cost(EPISODE_COST));
+        assert!(is_cost(FINAL_TRAIN_COST));
         assert!(!is_cost(CUMULATIVE_COST) && !is_cost(TEST_COST_STD) && !is_cost(LOSS_COST_Q));
         assert!(is_cost("eval/cost") && !is_cost("eval/return"));
     }

@@ -209,9 +209,9 @@ impl Sink for Terminal {
                 "epoch {:>3} | step {:>7} | train return {:>9.2} cost {:>7.2} | test return {:>9.2} ± {:<7.2} cost {:>7.2} | alpha {:.4} sigma {:.4} | {:.0} steps/s",
                 e.epoch, e.step, e.train_return, e.train_cost, e.test_return.mean, e.test_return.std, e.test_cost.mean, e.alpha, e.sigma, e.steps_per_second
             )),
-            Event::Finished { step, test_return, test_cost, cumulative_return, cumulative_cost, wall_time } => {
+            Event::Finished { step, test_return, test_cost, train_return, train_cost, cumulative_return, cumulative_cost, wall_time } => {
                 self.line(format!(
-                    "finished at step {step} in {wall_time:.0} s | final test return {:.2} ± {:.2}, cost {:.2} ± {:.2} | R = {cumulative_return:.1}, Z = {cumulative_cost:.1}",
+                    "finished at step {step} in {wall_time:.0} s | final test return {:.2} ± {:.2}, cost {:.2} ± {:.2} | train return {train_return:.2}, cost {train_cost:.2} after pre-training | R = {cumulative_return:.1}, Z = {cumulative_cost:.1}",
                     test_return.mean, test_return.std, test_cost.mean, test_cost.std
                 ));
             }

@@ -263,11 +263,15 @@ impl Metrics {
                 step,
                 test_return,
                 test_cost,
+                train_return,
+                train_cost,
                 cumulative_return,
                 cumulative_cost,
                 wall_time,
             } => {
                 let mut p = |name: &str, value: f64| self.point(name, 0, *step, *wall_time, value);
+                p(metrics::FINAL_TRAIN_RETURN, *train_return);
+                p(metrics::FINAL_TRAIN_COST, *train_cost);
                 p(metrics::FINAL_TEST_RETURN, test_return.mean);
                 p(metrics::FINAL_TEST_RETURN_STD, test_return.std);
                 p(metrics::FINAL_TEST_COST, test_cost.mean);

@@ -1,6 +1,7 @@
 //! Summary tables: per group of executions (seeds collapsed), the final test return and cost,
-//! the training return and cost, R, Z and wall time as mean ± std over the group's executions,
-//! optionally relative to a baseline group; as JSON, a booktabs table, or CSV.
+//! the training return and cost (over all epochs, and after pre-training), R, Z and wall time
+//! as mean ± std over the group's executions, optionally relative to a baseline group; as
+//! JSON, a booktabs table, or CSV.
 
 use std::collections::BTreeMap;
 
@@ -13,7 +14,7 @@ use crate::store::GroupFigures;
 
 /// Figures taken from each execution's last point of the series: the final evaluation's
 /// (`final/...`, more episodes, at the end of a run) and the last epoch's.
-pub const LAST: [&str; 10] = [
+pub const LAST: [&str; 12] = [
     metrics::TEST_RETURN,
     metrics::TEST_COST,
     metrics::CUMULATIVE_RETURN,
@@ -21,6 +22,8 @@ pub const LAST: [&str; 10] = [
     metrics::WALL_TIME,
     metrics::FINAL_TEST_RETURN,
     metrics::FINAL_TEST_COST,
+    metrics::FINAL_TRAIN_RETURN,
+    metrics::FINAL_TRAIN_COST,
     metrics::FINAL_CUMULATIVE_RETURN,
     metrics::FINAL_CUMULATIVE_COST,
     metrics::FINAL_WALL_TIME,
@@ -31,7 +34,7 @@ pub const MEAN: [&str; 2] = [metrics::TRAIN_RETURN, metrics::TRAIN_COST];
 /// The columns in order: key, heading, and the figures that give it, the first an execution
 /// has: a finished run's final evaluation, else (a run cut short or still going) its last
 /// epoch.
-const COLUMNS: [(&str, &str, &[&str]); 7] = [
+const COLUMNS: [(&str, &str, &[&str]); 9] = [
     (
         metrics::TEST_RETURN,
         "Test return",
@@ -51,6 +54,16 @@ const COLUMNS: [(&str, &str, &[&str]); 7] = [
         metrics::TRAIN_COST,
         "Train cost (mean)",
         &[metrics::TRAIN_COST],
+    ),
+    (
+        metrics::FINAL_TRAIN_RETURN,
+        "Train return (after pre-training)",
+        &[metrics::FINAL_TRAIN_RETURN],
+    ),
+    (
+        metrics::FINAL_TRAIN_COST,
+        "Train cost (after pre-training)",
+        &[metrics::FINAL_TRAIN_COST],
     ),
     (
         metrics::CUMULATIVE_RETURN,
