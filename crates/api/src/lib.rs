@@ -21,7 +21,9 @@ mod whole;
 pub use client::{Client, ClientError};
 pub use ids::{ExecutionId, ExperimentId, JobId, Token, TokenId};
 pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
-pub use spec::{COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, flatten, set_path};
+pub use spec::{
+    COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, VARIANT_PATH, flatten, set_path,
+};
 
 /// The header-free error body of every 4xx and 5xx answer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -53,6 +55,11 @@ pub struct ExperimentSpec {
     #[serde(default)]
     #[schema(schema_with = spec::grid_schema)]
     pub grid: BTreeMap<String, Vec<Value>>,
+    /// Named sets of settings, run as one more dimension of the grid: each job takes one
+    /// variant's settings and records its name as the `variant` setting. A table of
+    /// architectures (MLP, GRU, SA(4), ...) is a list, not a product.
+    #[serde(default)]
+    pub variants: Vec<Variant>,
     /// Seeds: each grid point runs once per seed; each at most once.
     #[serde(default = "default_seeds", deserialize_with = "whole::many")]
     #[schema(schema_with = spec::seeds_schema)]
@@ -70,6 +77,17 @@ pub struct ExperimentSpec {
     /// Only workers of this code version (git commit) may take the jobs.
     #[serde(default)]
     pub version: Option<String>,
+}
+
+/// One entry of [`ExperimentSpec::variants`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Variant {
+    /// Its name, the value of the jobs' `variant` setting: not blank, unique in the experiment.
+    pub name: String,
+    /// Dotted paths into `config` and the value each takes in this variant.
+    #[schema(value_type = Object)]
+    pub set: BTreeMap<String, Value>,
 }
 
 fn empty_object() -> Value {
@@ -578,7 +596,7 @@ pub struct Vocabulary {
     /// The keys executions sort by.
     pub sort_keys: &'static [&'static str],
     /// Every metric polab's runner records.
-    pub metrics: [metrics::Metric; 27],
+    pub metrics: [metrics::Metric; metrics::ALL.len()],
     /// The metrics an execution's overview shows first, of those it has.
     pub overview: [&'static str; 6],
 }

@@ -14,6 +14,8 @@ pub const ENCODER_PATH: &str = "agent.encoder.kind";
 pub const SEED_PATH: &str = "seed";
 /// Where a configuration holds its cost limit d (null: unconstrained).
 pub const COST_LIMIT_PATH: &str = "agent.cost_limit";
+/// The setting that names a job's variant (see [`ExperimentSpec::variants`]).
+pub const VARIANT_PATH: &str = "variant";
 
 /// The most jobs one experiment may expand into.
 const MAX_JOBS: usize = 100_000;
@@ -52,22 +54,25 @@ impl ExperimentSpec {
             return Err(format!("seed {seed} is listed twice"));
         }
         for (path, values) in &self.grid {
-            if path == SEED_PATH {
-                return Err("vary the seed with `seeds`, not in the grid".into());
+            if path == SEED_PATH || path == VARIANT_PATH {
+                return Err(format!("vary `{path}` with `{path}s`, not in the grid"));
             }
             if values.is_empty() {
                 return Err(format!("grid entry `{path}` has no values"));
             }
         }
+        self.check_variants()?;
+        let variants = self.variants.len().max(1);
         let count = self
             .grid
             .values()
-            .try_fold(self.seeds.len(), |n, v| n.checked_mul(v.len()))
+            .try_fold(self.seeds.len() * variants, |n, v| n.checked_mul(v.len()))
             .filter(|&n| n <= MAX_JOBS)
             .ok_or_else(|| format!("the experiment expands into more than {MAX_JOBS} jobs"))?;
         let mut jobs = Vec::with_capacity(count);
         for k in 0..count {
-            // Mixed-radix digits of k: the last grid key and then the seed vary fastest.
+            // Mixed-radix digits of k: the variant varies slowest, then the grid keys in order,
+            // the seed fastest.
             let mut rest = k;
             let seed = self.seeds[rest % self.seeds.len()];
             rest /= self.seeds.len();
@@ -78,6 +83,12 @@ impl ExperimentSpec {
             }
             let mut config = self.config.clone();
             let mut params = Map::new();
+            if let Some(variant) = self.variants.get(rest) {
+                for (path, value) in &variant.set {
+                    set_path(&mut config, path, value.clone())?;
+                }
+                params.insert(VARIANT_PATH.into(), Value::from(variant.name.clone()));
+            }
             for (path, value) in point.into_iter().rev() {
                 set_path(&mut config, path, value.clone())?;
                 params.insert(path.clone(), value.clone());
@@ -91,6 +102,28 @@ impl ExperimentSpec {
             });
         }
         Ok(jobs)
+    }
+
+    fn check_variants(&self) -> Result<(), String> {
+        let mut names = std::collections::BTreeSet::new();
+        for variant in &self.variants {
+            if variant.name.trim().is_empty() {
+                return Err("a variant needs a name".into());
+            }
+            if !names.insert(variant.name.as_str()) {
+                return Err(format!("variant `{}` is listed twice", variant.name));
+            }
+            for path in variant.set.keys() {
+                if path == SEED_PATH || self.grid.contains_key(path) {
+                    return Err(format!(
+                        "variant `{}` sets `{path}`, which the {} varies",
+                        variant.name,
+                        if path == SEED_PATH { "seeds" } else { "grid" }
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 }
 
@@ -232,6 +265,41 @@ mod tests {
         let wide = Value::Array(vec![json!(0); 400]);
         let huge = json!({"a": wide.clone(), "b": wide});
         assert!(err(huge, vec![1]).contains("more than"));
+    }
+
+    #[test]
+    fn variants_are_one_more_dimension_named_in_the_params() {
+        let mut spec = spec(json!({"agent.cost_limit": [null, 20]}), vec![1]);
+        spec.variants = serde_json::from_value(json!([
+            {"name": "MLP", "set": {"agent.encoder.kind": "mlp", "agent.encoder.layers": 3}},
+            {"name": "SA(4)", "set": {"agent.encoder.kind": "attention", "agent.encoder.heads": 4}},
+        ]))
+        .expect("variants");
+        let jobs = spec.expand().expect("expands");
+        assert_eq!(jobs.len(), 4);
+        assert_eq!(jobs[0].params["variant"], json!("MLP"));
+        assert_eq!(jobs[0].config["agent"]["encoder"]["layers"], json!(3));
+        assert_eq!(jobs[1].params["agent.cost_limit"], json!(20));
+        assert_eq!(jobs[3].params["variant"], json!("SA(4)"));
+        assert_eq!(jobs[3].config["agent"]["encoder"]["heads"], json!(4));
+        assert_eq!(
+            jobs[3].config["agent"]["gamma"],
+            json!(0.9),
+            "the base is kept"
+        );
+        assert!(jobs[3].config["agent"]["encoder"].get("layers").is_none());
+
+        let refused = |variants: Value| {
+            let mut s = spec.clone();
+            s.variants = serde_json::from_value(variants).expect("variants");
+            s.expand().expect_err("refused")
+        };
+        assert!(refused(json!([{"name": " ", "set": {}}])).contains("name"));
+        assert!(
+            refused(json!([{"name": "a", "set": {}}, {"name": "a", "set": {}}])).contains("twice")
+        );
+        assert!(refused(json!([{"name": "a", "set": {"agent.cost_limit": 1}}])).contains("grid"));
+        assert!(refused(json!([{"name": "a", "set": {"seed": 1}}])).contains("seeds"));
     }
 
     #[test]
