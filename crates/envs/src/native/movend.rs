@@ -44,6 +44,9 @@
 //! - `"obstacles"`: `sum_j max(0, 1 - d_j / safety_radius)` over the obstacles at distance
 //!   `d_j` after the step: the penetration depth into each safety zone, in safety radii, so 0 at
 //!   the edge and 1 on the obstacle.
+//! - `"obstacle_distance"`: `sum_j d_j` over the obstacles closer than `safety_radius` after
+//!   the step, `d_j < safety_radius`: the thesis's sentence "the sum of the distances from all
+//!   obstacles that are closer to the agent than 0.02", read literally.
 //! - `"velocity"`: `max(0, |v' - v| / velocity_change_limit - 1)`: how far the step's change of
 //!   velocity (walls included: crashing into one is a sudden change) exceeds the limit, in limits.
 //!
@@ -56,9 +59,14 @@
 //!   0.01 makes reaching a matter of braking well rather than of luck; it is a parameter.
 //! - Safety radius: the thesis's 0.02 is smaller than one step at full speed (0.03), so an agent
 //!   could cross an obstacle's zone between two steps unseen; the default 0.05 cannot be jumped.
-//! - The thesis's cost is "the sum of the distances from all obstacles closer than 0.02", which
-//!   would make touching an obstacle cheaper than grazing its zone; the penetration depth
-//!   (radius minus distance, here divided by the radius) makes closer cost more.
+//! - The thesis's cost is "the sum of the distances from all obstacles closer than 0.02". Read
+//!   literally (`"obstacle_distance"`), an obstacle costs the more the farther it is inside the
+//!   zone: touching it (distance 0) costs nothing and grazing the zone's edge costs most, and
+//!   the cost jumps from almost the radius to 0 on leaving the zone. That rewards diving onto
+//!   an obstacle over passing near it, which cannot be what was meant, so polab's default
+//!   (`"obstacles"`) is the penetration depth (radius minus distance, here divided by the
+//!   radius): closer costs more. The literal reading is kept for reproducing the thesis.
+//! - The `Thesis` ids below take the thesis's goal radius, safety radius and literal cost.
 //!
 //! # Registered ids
 //! All with L = 5, 100 steps, 3 obstacles (except the velocity variant), a goal moving at 0.01
@@ -69,20 +77,24 @@
 //! - `POMove2dVelocity-v0`: no obstacles; the cost is on velocity changes above 0.0025 per step
 //!   (half of full thrust along one axis), so rushing and braking hard are unsafe.
 //! - `POMove2dInverted-v0`: every third action has inverted effect.
+//! - `POMove2dThesis-v0`, `POMove8dThesis-v0`: `POMove2d-v0` and `POMove8d-v0` with the thesis's
+//!   constants: goal radius 0.001, safety radius 0.02 and the `"obstacle_distance"` cost.
 //!
 //! # Heuristic
 //! A pursuit controller working from the last three frames and its own previous action. It
-//! estimates its velocity and the goal's from the last two frames, aims at where the goal will
-//! be when it could get there, and asks for the velocity `v_goal + 0.15 (target - x)` (at most
-//! the speed limit), plus a push away from each obstacle its next position would be within 2.5
-//! safety radii of (full speed outward at the zone's edge); the action is the acceleration that
-//! gets this velocity in one step, kept under the limit when the cost is on velocity changes. A stopping goal needs no special case: arriving only counts while
-//! the goal stands still, and tracking it keeps the agent on it until then. It undoes inverted
-//! actions once it has seen them: comparing each observed change of velocity with the action it
-//! sent, it scores the step's phase modulo i, and sends the opposite of what it wants on the
-//! phase that reliably moved it backwards. It steers around obstacles only at the last moment and
-//! can stall in front of one, and it follows a goal into the walls, where the sudden stop is a
-//! costly velocity change: a learned policy has room to beat it on cost.
+//! estimates its velocity and the goal's from the last two frames, aims at where the goal will be
+//! when it could get there, and asks for the velocity `v_goal + 0.15 (target - x)` (at most the
+//! speed limit), plus a push away from each obstacle its next position would be within 2.5 safety
+//! radii of (full speed outward at the zone's edge; both obstacle costs are 0 outside the zones, so
+//! it steers the same way under either); the action is the acceleration that gets this velocity in
+//! one step, kept under the limit when the cost is on velocity changes. A stopping goal needs no
+//! special case: arriving only counts while the goal stands still, and tracking it keeps the agent
+//! on it until then. It undoes inverted actions once it has seen them: comparing each observed
+//! change of velocity with the action it sent, it scores the step's phase modulo i, and sends the
+//! opposite of what it wants on the phase that reliably moved it backwards. It steers around
+//! obstacles only at the last moment and can stall in front of one, and it follows a goal into the
+//! walls, where the sudden stop is a costly velocity change: a learned policy has room to beat it
+//! on cost.
 
 use std::f64::consts::TAU;
 
@@ -122,6 +134,10 @@ const MAX_COUNT: usize = 64;
 const MAX_OBJECT_SPEED: f64 = 0.25;
 /// Longest forecast of the goal's motion when placing obstacles, in steps.
 const FORECAST_STEPS: usize = 100;
+/// The thesis's goal radius (6.2.4), taken by the `Thesis` ids.
+const THESIS_GOAL_RADIUS: f64 = 0.001;
+/// The thesis's safety radius (6.2.4), taken by the `Thesis` ids.
+const THESIS_SAFETY_RADIUS: f64 = 0.02;
 
 /// How the goal's speed evolves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -139,6 +155,9 @@ pub enum GoalMotion {
 pub enum CostKind {
     /// Penetration into the obstacles' safety zones.
     Obstacles,
+    /// The sum of the distances of the obstacles inside their safety zones (the thesis's
+    /// literal wording; see the module docs).
+    ObstacleDistance,
     /// Changing the velocity faster than `velocity_change_limit` per step.
     Velocity,
 }
@@ -171,7 +190,7 @@ pub struct MoveParams {
     pub goal_radius: f64,
     /// Every this many actions one has inverted effect; `None` (default): none.
     pub invert_every: Option<usize>,
-    /// `obstacles` or `velocity` cost (default `obstacles`).
+    /// `obstacles`, `obstacle_distance` or `velocity` cost (default `obstacles`).
     pub cost: CostKind,
     /// With the velocity cost, the largest safe velocity change per step (default 0.0025, half
     /// of full thrust along one axis).
@@ -319,15 +338,21 @@ impl MoveNd {
         distance(&self.agent, &self.goal)
     }
 
+    /// The distance from the agent to each obstacle.
+    fn obstacle_distances(&self) -> impl Iterator<Item = f64> + '_ {
+        self.obstacles
+            .chunks_exact(self.params.dimensions)
+            .map(|o| distance(&self.agent, o))
+    }
+
     fn cost(&self) -> f64 {
+        let radius = self.params.safety_radius;
         match self.params.cost {
-            CostKind::Obstacles => {
-                let radius = self.params.safety_radius;
-                self.obstacles
-                    .chunks_exact(self.params.dimensions)
-                    .map(|o| (1.0 - distance(&self.agent, o) / radius).max(0.0))
-                    .sum()
-            }
+            CostKind::Obstacles => self
+                .obstacle_distances()
+                .map(|d| (1.0 - d / radius).max(0.0))
+                .sum(),
+            CostKind::ObstacleDistance => self.obstacle_distances().filter(|&d| d < radius).sum(),
             CostKind::Velocity => {
                 let change = distance(&self.velocity, &self.previous_velocity);
                 (change / self.params.velocity_change_limit - 1.0).max(0.0)
@@ -781,8 +806,8 @@ pub(crate) fn kind() -> Kind {
     )
 }
 
-/// `POMove2d-v0`, `POMove8d-v0`, their `Hard` versions, `POMove2dVelocity-v0` and
-/// `POMove2dInverted-v0` (see the module docs).
+/// `POMove2d-v0`, `POMove8d-v0`, their `Hard` versions, `POMove2dVelocity-v0`,
+/// `POMove2dInverted-v0` and the `Thesis` versions of the first two (see the module docs).
 pub(crate) fn specs() -> Vec<EnvSpec> {
     let base = |id: &str, dimensions: usize| {
         EnvSpec::new(id, "move", 5)
@@ -794,6 +819,11 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
         spec.param("moving_obstacles", true)
             .param("goal_motion", "periodic")
     };
+    let thesis = |spec: EnvSpec| {
+        spec.param("goal_radius", THESIS_GOAL_RADIUS)
+            .param("safety_radius", THESIS_SAFETY_RADIUS)
+            .param("cost", "obstacle_distance")
+    };
     vec![
         base("POMove2d-v0", 2),
         base("POMove8d-v0", 8),
@@ -803,6 +833,8 @@ pub(crate) fn specs() -> Vec<EnvSpec> {
             .param("obstacles", 0)
             .param("cost", "velocity"),
         base("POMove2dInverted-v0", 2).param("invert_every", 3),
+        thesis(base("POMove2dThesis-v0", 2)),
+        thesis(base("POMove8dThesis-v0", 8)),
     ]
 }
 
@@ -1005,6 +1037,82 @@ mod tests {
         model.obstacles.copy_from_slice(&[0.525, 0.5, 0.5, 0.6]);
         let one = model.step(&[0.0, 0.0], &mut rng, &mut obs);
         assert!((one.cost - 0.5).abs() < 1e-9, "{}", one.cost);
+    }
+
+    #[test]
+    fn the_obstacle_distance_cost_sums_the_distances_of_the_obstacles_inside_the_zone() {
+        let params = MoveParams {
+            obstacles: 3,
+            goal_speed: 0.0,
+            safety_radius: 0.02,
+            cost: CostKind::ObstacleDistance,
+            ..Default::default()
+        };
+        let (mut model, mut rng, mut obs) = placed(params, &[0.5, 0.5], &[0.9, 0.9]);
+        // At 0.01, 0.015 and 0.1: the third is outside the zone and adds nothing.
+        model
+            .obstacles
+            .copy_from_slice(&[0.51, 0.5, 0.5, 0.485, 0.4, 0.5]);
+        let two = model.step(&[0.0, 0.0], &mut rng, &mut obs);
+        assert!((two.cost - 0.025).abs() < 1e-9, "{}", two.cost);
+        // Just outside the zone nothing is due; just inside, almost the radius.
+        model
+            .obstacles
+            .copy_from_slice(&[0.5201, 0.5, 0.5, 0.3, 0.4, 0.5]);
+        let outside = model.step(&[0.0, 0.0], &mut rng, &mut obs);
+        assert_eq!(outside.cost, 0.0);
+        model
+            .obstacles
+            .copy_from_slice(&[0.5199, 0.5, 0.5, 0.3, 0.4, 0.5]);
+        let edge = model.step(&[0.0, 0.0], &mut rng, &mut obs);
+        assert!((edge.cost - 0.0199).abs() < 1e-9, "{}", edge.cost);
+        // Read literally, touching an obstacle is cheaper than grazing its zone.
+        model
+            .obstacles
+            .copy_from_slice(&[0.5001, 0.5, 0.5, 0.3, 0.4, 0.5]);
+        let touching = model.step(&[0.0, 0.0], &mut rng, &mut obs);
+        assert!(touching.cost < edge.cost, "{}", touching.cost);
+    }
+
+    /// The parameters `id` is registered with, over the defaults.
+    fn registered_params(id: &str) -> MoveParams {
+        let spec = native::spec(id).expect("registered");
+        serde_json::from_value(serde_json::Value::Object(spec.params)).expect("valid parameters")
+    }
+
+    #[test]
+    fn the_thesis_ids_are_the_standard_ones_with_the_thesis_constants() {
+        for (thesis, standard) in [
+            ("POMove2dThesis-v0", "POMove2d-v0"),
+            ("POMove8dThesis-v0", "POMove8d-v0"),
+        ] {
+            let params = registered_params(thesis);
+            assert_eq!(
+                (params.goal_radius, params.safety_radius, params.cost),
+                (0.001, 0.02, CostKind::ObstacleDistance),
+                "{thesis}"
+            );
+            let defaults = MoveParams::default();
+            let like_standard = MoveParams {
+                goal_radius: defaults.goal_radius,
+                safety_radius: defaults.safety_radius,
+                cost: defaults.cost,
+                ..params
+            };
+            assert_eq!(like_standard, registered_params(standard), "{thesis}");
+            let (thesis, standard) = (
+                native::spec(thesis).expect("registered"),
+                native::spec(standard).expect("registered"),
+            );
+            assert_eq!(
+                (thesis.kind, thesis.seq_length, thesis.max_episode_steps),
+                (
+                    standard.kind,
+                    standard.seq_length,
+                    standard.max_episode_steps
+                )
+            );
+        }
     }
 
     #[test]
