@@ -183,7 +183,11 @@ fn the_training_return_after_pre_training_leaves_out_exactly_the_pre_training_ep
         })
         .collect();
     assert_eq!(
-        train.iter().map(|r| (r.step, r.length)).take(3).collect::<Vec<_>>(),
+        train
+            .iter()
+            .map(|r| (r.step, r.length))
+            .take(3)
+            .collect::<Vec<_>>(),
         [(30, 30), (60, 30), (90, 30)]
     );
     let agents = &train[2..];

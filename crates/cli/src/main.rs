@@ -16,6 +16,7 @@ mod bench;
 mod envs;
 mod export;
 mod platform;
+mod reproduce;
 mod train;
 
 /// Safe reinforcement learning in long-horizon, partially observable environments.
@@ -55,6 +56,9 @@ enum Command {
     /// Export a chart or summary table from a server as SVG, LaTeX or CSV.
     #[command(subcommand)]
     Export(export::ExportCommand),
+    /// Run a table or figure of the thesis and compare it with the thesis's numbers
+    /// (`polab reproduce list` lists them).
+    Reproduce(Box<reproduce::ReproduceArgs>),
 }
 
 fn main() -> ExitCode {
@@ -80,5 +84,6 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Health(args) => platform::health(args),
         Command::Work(args) => platform::work(*args),
         Command::Export(command) => export::run(command),
+        Command::Reproduce(args) => reproduce::run(*args),
     }
 }

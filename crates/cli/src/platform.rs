@@ -1,17 +1,18 @@
 //! The experiment platform's commands: `serve`, `token`, `submit`, `status`, `work` and `demo`.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
 use polab_agents::resolve_config;
 use polab_api::{Client, ExecutionFilter, ExperimentId, ExperimentSpec, Role, Token};
-use polab_runner::WorkerConfig;
+use polab_runner::{WorkError, WorkSummary, WorkerConfig};
 use polab_server::{AppState, Settings, Store};
 use serde_json::json;
 use tokio::sync::watch;
+use tokio::task::JoinHandle;
 
 use crate::train::BackendArg;
 
@@ -42,7 +43,7 @@ pub struct DatabaseArgs {
 }
 
 impl DatabaseArgs {
-    async fn open(&self) -> anyhow::Result<Store> {
+    pub(crate) async fn open(&self) -> anyhow::Result<Store> {
         let url = self.database_url.clone().unwrap_or_else(Store::default_url);
         Store::connect(&url)
             .await
@@ -166,7 +167,7 @@ pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 /// Turns true at the first SIGTERM or SIGINT.
-fn stop_signal() -> watch::Receiver<bool> {
+pub(crate) fn stop_signal() -> watch::Receiver<bool> {
     let (tx, rx) = watch::channel(false);
     tokio::spawn(async move {
         let ctrl_c = tokio::signal::ctrl_c();
@@ -369,32 +370,10 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             experiment.id,
             experiment.jobs.total()
         );
-        let mut workers = Vec::new();
-        for w in 0..2 {
-            let token = polab_server::create_token(&store, Role::Worker, "demo").await?;
-            let mut config = WorkerConfig::new(&base, Some(token.token));
-            config.name = format!("demo-worker-{w}");
-            config.work_dir = std::env::temp_dir().join(format!("polab-demo-{w}"));
-            config.poll = Duration::from_millis(500);
-            config.exit_when_idle = args.exit_when_done;
-            workers.push(tokio::spawn(polab_runner::work(config, stop.clone())));
-        }
-        let mut last = None;
-        loop {
-            let e = submitter.experiment(experiment.id).await?;
-            if last != Some(e.jobs) {
-                let j = e.jobs;
-                println!(
-                    "  queued {}  running {}  succeeded {}  failed {}",
-                    j.queued, j.running, j.succeeded, j.failed
-                );
-                last = Some(j);
-            }
-            if e.jobs.finished() || *stop.borrow() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(500)).await;
-        }
+        let work = std::env::temp_dir().join("polab-demo");
+        let workers =
+            local_workers(&store, &base, 2, "demo", &work, args.exit_when_done, &stop).await?;
+        wait_for(&submitter, experiment.id, &stop).await?;
         print_results(&submitter, experiment.id).await?;
         if !args.exit_when_done {
             println!("serving on {base}/api/ until Ctrl-C");
@@ -410,6 +389,56 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// Workers of this process for the server at `base` on `store`: `count` of them, named
+/// `{name}-worker-N`, each with its own token and its work directory `work/worker-N` (where a
+/// job handed back is resumed from when the same directory takes it again).
+pub(crate) async fn local_workers(
+    store: &Store,
+    base: &str,
+    count: usize,
+    name: &str,
+    work: &Path,
+    exit_when_idle: bool,
+    stop: &watch::Receiver<bool>,
+) -> anyhow::Result<Vec<JoinHandle<Result<WorkSummary, WorkError>>>> {
+    let mut workers = Vec::with_capacity(count);
+    for w in 0..count {
+        let token = polab_server::create_token(store, Role::Worker, name).await?;
+        let mut config = WorkerConfig::new(base, Some(token.token));
+        config.name = format!("{name}-worker-{w}");
+        config.work_dir = work.join(format!("worker-{w}"));
+        config.poll = Duration::from_millis(500);
+        config.exit_when_idle = exit_when_idle;
+        workers.push(tokio::spawn(polab_runner::work(config, stop.clone())));
+    }
+    Ok(workers)
+}
+
+/// Waits until every job of `experiment` has finished, or `stop` turns true, printing the job
+/// counts as they change; the experiment as it then is.
+pub(crate) async fn wait_for(
+    client: &Client,
+    experiment: ExperimentId,
+    stop: &watch::Receiver<bool>,
+) -> anyhow::Result<polab_api::Experiment> {
+    let mut last = None;
+    loop {
+        let e = client.experiment(experiment).await?;
+        if last != Some(e.jobs) {
+            let j = e.jobs;
+            println!(
+                "  queued {}  running {}  succeeded {}  failed {}  cancelled {}",
+                j.queued, j.running, j.succeeded, j.failed, j.cancelled
+            );
+            last = Some(j);
+        }
+        if e.jobs.finished() || *stop.borrow() {
+            return Ok(e);
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
 }
 
 async fn print_results(client: &Client, experiment: ExperimentId) -> anyhow::Result<()> {

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use polab_api::{
     Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, Finish, Heartbeat, JobState,
-    Outcome, Point,
+    Outcome, Point, TableRequest,
 };
 use polab_server::testing::{
     DIALECTS, TestServer, claim_request, next_claim, server, spec, submit,
@@ -631,6 +631,65 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
             .await
             .expect_err("an unknown sort key");
         assert_eq!(err.status(), Some(StatusCode::UNPROCESSABLE_ENTITY));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn executions_filter_and_group_by_their_variant() {
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        submit(
+            &s,
+            json!({
+                "name": "architectures", "seeds": [1, 2],
+                "config": {"env": "POCanon16-v0"},
+                "variants": [
+                    {"name": "MLP", "set": {"agent.encoder.kind": "mlp", "agent.encoder.layers": 3}},
+                    {"name": "SA(4)", "set": {"agent.encoder.kind": "attention", "agent.encoder.heads": 4}},
+                ],
+            }),
+        )
+        .await;
+        while let Some(claim) = next_claim(&s, "a").await {
+            let finish = Finish {
+                attempt: claim.attempt,
+                outcome: Outcome::Succeeded,
+                error: None,
+            };
+            s.worker
+                .finish(claim.job_id, &finish)
+                .await
+                .expect("finish");
+        }
+        let by_variant = ExecutionFilter {
+            params: vec![("variant".into(), json!("SA(4)"))],
+            ..Default::default()
+        };
+        let found = s
+            .anonymous
+            .executions(&by_variant)
+            .await
+            .expect("executions");
+        assert_eq!(found.total, 2, "{dialect:?}");
+        assert!(found.items.iter().all(|e| e.encoder == "attention"));
+        let table = s
+            .anonymous
+            .table(
+                &ExecutionFilter::default(),
+                &TableRequest {
+                    group_by: Some(vec!["variant".into()]),
+                    ..Default::default()
+                },
+            )
+            .await
+            .expect("table");
+        let keys: Vec<_> = table
+            .rows
+            .iter()
+            .map(|r| r.key["variant"].clone())
+            .collect();
+        assert_eq!(keys, [json!("MLP"), json!("SA(4)")], "{dialect:?}");
+        assert!(table.rows.iter().all(|r| r.executions == 2));
     }
 }
 

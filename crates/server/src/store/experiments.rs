@@ -2,7 +2,7 @@
 
 use polab_api::{
     ENCODER_PATH, ENV_PATH, Experiment, ExperimentId, ExperimentSpec, JobCounts, JobId, JobSpec,
-    JobState, flatten,
+    JobState, VARIANT_PATH, flatten,
 };
 use serde_json::{Map, Value};
 use sqlx::Row;
@@ -91,6 +91,12 @@ impl Store {
         )
         .await?;
         for (env, encoder, params, seed, config) in resolved {
+            // The settings executions filter and group by: the resolved configuration's, and
+            // the variant's name, which is no setting of the configuration.
+            let mut settings = flatten(&config);
+            if let Some(name) = params.get(VARIANT_PATH) {
+                settings.push((VARIANT_PATH.to_owned(), name.clone()));
+            }
             let job: i64 = sqlx::query(
                 "INSERT INTO jobs (experiment_id, state, priority, max_attempts, pin_image, \
                  pin_version, env, encoder, seed, params, config, created_at, updated_at) \
@@ -116,7 +122,7 @@ impl Store {
                 &mut tx,
                 "INSERT INTO job_params (job_id, path, value) VALUES ",
                 "",
-                flatten(&config)
+                settings
                     .into_iter()
                     .map(|(path, value)| {
                         vec![Arg::Int(job), Arg::Text(path), Arg::Text(canonical(&value))]

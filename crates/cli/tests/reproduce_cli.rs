@@ -1,0 +1,133 @@
+//! `polab reproduce`: every entry of `experiments/thesis/` at the smoke budget through an
+//! embedded server and its workers, the experiment reused on a second run, and bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const POLAB: &str = env!("CARGO_BIN_EXE_polab");
+
+fn thesis_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../experiments/thesis")
+}
+
+fn reproduce(dir: &Path, args: &[&str]) -> Output {
+    let database = format!("sqlite://{}", dir.join("polab.sqlite").display());
+    Command::new(POLAB)
+        .arg("reproduce")
+        .args(args)
+        .args([
+            "--budget",
+            "smoke",
+            "--workers",
+            "2",
+            "--database-url",
+            &database,
+        ])
+        .arg("--out")
+        .arg(dir.join("out"))
+        .arg("--from")
+        .arg(thesis_dir())
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("polab runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn entries() -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(thesis_dir())
+        .expect("the entries")
+        .filter_map(|e| e.ok()?.path().file_stem()?.to_str().map(str::to_owned))
+        .filter(|n| n != "numbers")
+        .collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn every_entry_runs_at_the_smoke_budget_and_writes_its_table_charts_and_comparison() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let run = reproduce(dir.path(), &["all"]);
+    let (stdout, stderr) = (text(&run.stdout), text(&run.stderr));
+    assert!(run.status.success(), "{stdout}\n{stderr}");
+    for name in entries() {
+        let out = dir.path().join("out").join(&name);
+        for file in ["comparison.md", "comparison.csv", "table.tex", "table.csv"] {
+            assert!(out.join(file).is_file(), "{name}: {file} is missing");
+        }
+        let comparison = std::fs::read_to_string(out.join("comparison.md")).expect("readable");
+        assert!(
+            comparison.contains("budget `smoke`"),
+            "{name}: {comparison}"
+        );
+        assert!(
+            comparison.contains(", 0 failed"),
+            "{name}: no job fails: {comparison}"
+        );
+        assert!(
+            !comparison.contains("no group has"),
+            "{name}: every thesis row and claim finds its group: {comparison}"
+        );
+        let entry =
+            std::fs::read_to_string(thesis_dir().join(format!("{name}.toml"))).expect("the entry");
+        if entry.contains("[[chart]]") {
+            let svgs = std::fs::read_dir(&out)
+                .expect("the outputs")
+                .filter(|e| {
+                    e.as_ref()
+                        .is_ok_and(|e| e.path().extension().is_some_and(|x| x == "svg"))
+                })
+                .count();
+            assert!(svgs > 0, "{name}: its charts are drawn");
+        }
+    }
+
+    // The store holds every entry's experiment now: a second run reuses it, `--fresh` does not.
+    let again = reproduce(dir.path(), &["table-7.3"]);
+    let stdout = text(&again.stdout);
+    assert!(again.status.success(), "{stdout}{}", text(&again.stderr));
+    assert!(stdout.contains("table-7.3: reusing experiment"), "{stdout}");
+    let fresh = reproduce(dir.path(), &["table-7.3", "--fresh"]);
+    let stdout = text(&fresh.stdout);
+    assert!(fresh.status.success(), "{stdout}{}", text(&fresh.stderr));
+    assert!(
+        !stdout.contains("reusing") && stdout.contains("4 jobs"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn an_unknown_entry_or_budget_is_an_error_naming_the_choices() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let unknown = reproduce(dir.path(), &["table-9.9"]);
+    let stderr = text(&unknown.stderr);
+    assert_eq!(unknown.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("table-9.9") && stderr.contains("table-7.3"),
+        "{stderr}"
+    );
+
+    let budget = Command::new(POLAB)
+        .args(["reproduce", "table-7.3", "--budget", "huge"])
+        .output()
+        .expect("polab runs");
+    let stderr = text(&budget.stderr);
+    assert_eq!(budget.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("laptop") && stderr.contains("smoke"),
+        "{stderr}"
+    );
+
+    let listed = Command::new(POLAB)
+        .args(["reproduce", "list", "--from"])
+        .arg(thesis_dir())
+        .output()
+        .expect("polab runs");
+    let stdout = text(&listed.stdout);
+    assert!(listed.status.success(), "{}", text(&listed.stderr));
+    for name in entries() {
+        assert!(stdout.contains(&name), "{name} is listed: {stdout}");
+    }
+}
