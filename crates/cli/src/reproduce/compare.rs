@@ -22,9 +22,13 @@ pub struct Stat {
 }
 
 impl Stat {
-    /// The standard error of the mean.
+    /// The standard error of the mean; infinite from one execution, whose spread is unknown.
     fn sem(&self) -> f64 {
-        self.std / (self.n.max(1) as f64).sqrt()
+        if self.n < 2 {
+            f64::INFINITY
+        } else {
+            self.std / (self.n as f64).sqrt()
+        }
     }
 }
 
@@ -292,7 +296,8 @@ pub struct Claim {
 }
 
 /// What the data say of a claim. A difference counts when it exceeds twice its standard error
-/// (the groups' standard errors of the mean added in quadrature).
+/// (the groups' standard errors of the mean added in quadrature; a group of one execution has
+/// no spread to go by, so its differences never count).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Verdict {
     /// Every step goes the claimed way, beyond the spread.
@@ -323,6 +328,7 @@ impl fmt::Display for Verdict {
 fn below(a: (f64, f64), b: (f64, f64)) -> Verdict {
     let ((ma, sa), (mb, sb)) = (a, b);
     let diff = mb - ma;
+    // A group of one execution has an infinite standard error: its differences stay within.
     let margin = 2.0 * sa.hypot(sb);
     if diff > margin {
         Verdict::Holds
@@ -717,6 +723,20 @@ mod tests {
         assert_eq!(under.decide(&groups).verdict, Verdict::Unclear);
         under.below = Some(3.5);
         assert_eq!(under.decide(&groups).verdict, Verdict::Leans);
+        // One execution has no spread to go by: never beyond it.
+        let one = [Measured {
+            cells: BTreeMap::from([(
+                "test/cost".to_owned(),
+                Stat {
+                    mean: 3.0,
+                    std: 0.0,
+                    n: 1,
+                },
+            )]),
+            ..groups[0].clone()
+        }];
+        under.below = Some(40.0);
+        assert_eq!(under.decide(&one).verdict, Verdict::Leans);
     }
 
     #[test]
