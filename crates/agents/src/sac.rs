@@ -663,7 +663,6 @@ mod tests {
     use super::*;
     use crate::backend::Backend;
     use crate::duals::discounted_limit;
-    use crate::train::TrainRng;
 
     /// A batch of `size` rows, every cost 1 and every value in [0, 1).
     fn constant_cost_batch(dims: Dims, size: usize) -> Batch {
@@ -698,7 +697,7 @@ mod tests {
         config.encoder.hidden = 8;
         let device = Backend::Cpu.device().expect("cpu");
         let mut sac = Sac::new(config, dims, &device, 3).expect("learner");
-        let mut rng = TrainRng::seed_from_u64(3);
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(3);
         let stats = sac
             .update(&constant_cost_batch(dims, 8), 1, &mut rng)
             .expect("finite");

@@ -181,6 +181,19 @@ pub async fn next_claim(s: &TestServer, worker: &str) -> Option<polab_api::Claim
         .claim
 }
 
+/// Ends the attempt of `claim` with `outcome`, which the server must accept.
+pub async fn finish(s: &TestServer, claim: &polab_api::Claim, outcome: polab_api::Outcome) {
+    let finish = polab_api::Finish {
+        attempt: claim.attempt,
+        outcome,
+        error: None,
+    };
+    s.worker
+        .finish(claim.job_id, &finish)
+        .await
+        .expect("finish");
+}
+
 /// A claim by `worker` of the tests' version.
 pub fn claim_request(worker: &str) -> ClaimRequest {
     ClaimRequest {

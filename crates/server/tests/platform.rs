@@ -10,7 +10,7 @@ use polab_api::{
     Outcome, Point, TableRequest,
 };
 use polab_server::testing::{
-    DIALECTS, TestServer, claim_request, next_claim, server, spec, submit,
+    DIALECTS, TestServer, claim_request, finish, next_claim, server, spec, submit,
 };
 use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
@@ -505,15 +505,7 @@ async fn executions_filter_by_env_encoder_state_tag_and_any_hyperparameter() {
             } else {
                 Outcome::Succeeded
             };
-            let finish = Finish {
-                attempt: claim.attempt,
-                outcome,
-                error: None,
-            };
-            s.worker
-                .finish(claim.job_id, &finish)
-                .await
-                .expect("finish");
+            finish(&s, &claim, outcome).await;
             ran.insert(claim.execution_id, outcome);
         }
         assert_eq!(ran.len(), 7);
@@ -651,15 +643,7 @@ async fn executions_filter_and_group_by_their_variant() {
         )
         .await;
         while let Some(claim) = next_claim(&s, "a").await {
-            let finish = Finish {
-                attempt: claim.attempt,
-                outcome: Outcome::Succeeded,
-                error: None,
-            };
-            s.worker
-                .finish(claim.job_id, &finish)
-                .await
-                .expect("finish");
+            finish(&s, &claim, Outcome::Succeeded).await;
         }
         let by_variant = ExecutionFilter {
             params: vec![("variant".into(), json!("SA(4)"))],
@@ -728,15 +712,7 @@ async fn cancel_stops_queued_jobs_and_reaches_running_ones_by_heartbeat() {
             .await
             .expect("beat");
         assert!(beat.cancel);
-        let finish = Finish {
-            attempt: claim.attempt,
-            outcome: Outcome::Cancelled,
-            error: None,
-        };
-        s.worker
-            .finish(claim.job_id, &finish)
-            .await
-            .expect("finish");
+        finish(&s, &claim, Outcome::Cancelled).await;
         assert_eq!(
             s.anonymous
                 .experiment(e.id)

@@ -5,10 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use polab_api::{
-    Band, Batch, Chart, ChartStyle, ExecutionFilter, Finish, Format, Outcome, Point, TableRequest,
-    XAxis,
+    Band, Batch, Chart, ChartStyle, ExecutionFilter, Format, Outcome, Point, TableRequest, XAxis,
 };
-use polab_server::testing::{DIALECTS, TestServer, next_claim, server, submit};
+use polab_server::testing::{DIALECTS, TestServer, finish, next_claim, server, submit};
 use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
 use serde_json::json;
@@ -64,15 +63,7 @@ async fn seed(s: &TestServer) {
             events: vec![],
         };
         s.worker.upload(claim.job_id, &batch).await.expect("upload");
-        let finish = Finish {
-            attempt: claim.attempt,
-            outcome: Outcome::Succeeded,
-            error: None,
-        };
-        s.worker
-            .finish(claim.job_id, &finish)
-            .await
-            .expect("finish");
+        finish(s, &claim, Outcome::Succeeded).await;
     }
 }
 
