@@ -328,9 +328,16 @@ mod tests {
             ],
         )];
         let table = summary_table(&TableRequest::default(), vec![], groups).expect("a table");
-        let cells = &table.rows[0].cells;
-        assert_eq!(cells[0].mean, Some(16.0), "12 (final) and 20 (last epoch)");
-        assert_eq!(cells[6].mean, Some(6.5));
+        let cell = |key: &str| {
+            let k = table.columns.iter().position(|c| c.key == key);
+            table.rows[0].cells[k.expect("a column")].clone()
+        };
+        assert_eq!(
+            cell(metrics::TEST_RETURN).mean,
+            Some(16.0),
+            "12 (final) and 20 (last epoch)"
+        );
+        assert_eq!(cell(metrics::WALL_TIME).mean, Some(6.5));
     }
 
     #[test]
