@@ -67,47 +67,10 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
     }
     let chosen = select(&all, &args.entries)?;
     let numbers = ThesisNumbers::load(&args.from.join(NUMBERS_FILE))?;
-    let mut specs = Vec::with_capacity(chosen.len());
-    for named in &chosen {
-        let entry = &named.entry;
-        for compared in &entry.tables {
-            let table = numbers
-                .table(&compared.table)
-                .with_context(|| format!("entry {}", named.name))?;
-            if let Some(heading) = table
-                .columns
-                .iter()
-                .find(|c| !compared.columns.contains_key(*c))
-            {
-                anyhow::bail!(
-                    "entry {}: thesis table {} has a column `{heading}` it does not measure",
-                    named.name,
-                    table.id
-                );
-            }
-        }
-        for id in &entry.facts {
-            numbers
-                .fact(id)
-                .with_context(|| format!("entry {}", named.name))?;
-        }
-        let spec = entry.experiment(args.budget)?;
-        let groups = planned(&entry.experiment, &spec, entry.group_by.as_deref(), |c| {
-            resolve_config(c).ok()
-        })
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("entry {}", named.name))?;
-        for compared in &entry.tables {
-            let missing = unmatched(numbers.table(&compared.table)?, &groups);
-            anyhow::ensure!(
-                missing.is_empty(),
-                "entry {}: thesis rows without a group of their own:\n  {}",
-                named.name,
-                missing.join("\n  ")
-            );
-        }
-        specs.push(spec);
-    }
+    let specs = chosen
+        .iter()
+        .map(|named| prepare(named, &numbers, args.budget))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     runtime()?.block_on(async {
         // Local workers stop when this process is told to, or once everything is done.
         let (done, stop) = watch::channel(false);
@@ -197,6 +160,49 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// The entry's experiment at `budget`, once everything it refers to is there: each thesis table
+/// and fact it names, a measure of each of a table's columns, and, among the groups the
+/// experiment will have, exactly one for each row of a table.
+fn prepare(
+    named: &Named,
+    numbers: &ThesisNumbers,
+    budget: Budget,
+) -> anyhow::Result<ExperimentSpec> {
+    let entry = &named.entry;
+    let context = || format!("entry {}", named.name);
+    for id in &entry.facts {
+        numbers.fact(id).with_context(context)?;
+    }
+    let spec = entry.experiment(budget)?;
+    let groups = planned(&entry.experiment, &spec, entry.group_by.as_deref(), |c| {
+        resolve_config(c).ok()
+    })
+    .map_err(anyhow::Error::msg)
+    .with_context(context)?;
+    for compared in &entry.tables {
+        let table = numbers.table(&compared.table).with_context(context)?;
+        if let Some(heading) = table
+            .columns
+            .iter()
+            .find(|c| !compared.columns.contains_key(*c))
+        {
+            anyhow::bail!(
+                "entry {}: thesis table {} has a column `{heading}` it does not measure",
+                named.name,
+                table.id
+            );
+        }
+        let missing = unmatched(table, &groups);
+        anyhow::ensure!(
+            missing.is_empty(),
+            "entry {}: thesis rows without a group of their own:\n  {}",
+            named.name,
+            missing.join("\n  ")
+        );
+    }
+    Ok(spec)
 }
 
 /// `polab reproduce list`: each entry with its jobs and environment steps at every budget.
@@ -378,44 +384,30 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../experiments/thesis")
     }
 
-    /// Every entry at every budget: its jobs valid configurations, each thesis row it compares
-    /// and each group its claims name picked out by exactly one of its groups.
+    /// Every entry at every budget: prepared (its thesis rows matched), its jobs valid
+    /// configurations, and each group its claims name picked out by exactly one of its groups.
     #[test]
     fn every_entry_runs_at_every_budget_and_matches_its_thesis_rows() {
         let dir = thesis_dir();
         let all = entry::load_all(&dir).expect("the entries");
         let numbers = ThesisNumbers::load(&dir.join(NUMBERS_FILE)).expect("the numbers");
         assert!(all.len() >= 15, "{} entries", all.len());
-        let resolve = |config| resolve_config(config).ok();
         for named in &all {
             let entry = &named.entry;
             for budget in [Budget::Thesis, Budget::Laptop, Budget::Smoke] {
-                let spec = entry.experiment(budget).expect("a spec");
+                let spec = match prepare(named, &numbers, budget) {
+                    Ok(spec) => spec,
+                    Err(e) => panic!("{} at {budget:?}: {e:#}", named.name),
+                };
                 for job in spec.expand().expect("expands") {
                     if let Err(e) = resolve_config(job.config.clone()) {
                         panic!("{} at {budget:?}: {e}: {}", named.name, job.config);
                     }
                 }
-                let groups = planned(&entry.experiment, &spec, entry.group_by.as_deref(), resolve)
-                    .expect("groups");
-                for compared in &entry.tables {
-                    let table = numbers.table(&compared.table).expect("a thesis table");
-                    let missing = unmatched(table, &groups);
-                    assert!(
-                        missing.is_empty(),
-                        "{} at {budget:?}: {missing:#?}",
-                        named.name
-                    );
-                    assert!(
-                        table
-                            .columns
-                            .iter()
-                            .all(|c| compared.columns.contains_key(c)),
-                        "{}: {} has unmeasured columns",
-                        named.name,
-                        table.id
-                    );
-                }
+                let groups = planned(&entry.experiment, &spec, entry.group_by.as_deref(), |c| {
+                    resolve_config(c).ok()
+                })
+                .expect("groups");
                 for claim in &entry.claims {
                     let decided = claim.decide(&groups);
                     assert!(
@@ -426,9 +418,6 @@ mod tests {
                         decided.verdict
                     );
                 }
-            }
-            for id in &entry.facts {
-                numbers.fact(id).expect("a thesis fact");
             }
         }
     }
