@@ -188,6 +188,24 @@ impl TableRequest {
     }
 }
 
+/// How a group of executions is named in legends and tables: its settings as `path=value`,
+/// the variant by its name alone, an unset value (the unconstrained cost limit) as `none`, and
+/// "all" for a single group of everything.
+pub fn group_label(key: &Map<String, Value>) -> String {
+    if key.is_empty() {
+        return "all".to_owned();
+    }
+    key.iter()
+        .map(|(path, value)| match value {
+            Value::String(s) if path == crate::VARIANT_PATH => s.clone(),
+            Value::String(s) => format!("{path}={s}"),
+            Value::Null => format!("{path}=none"),
+            other => format!("{path}={other}"),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// A column of a summary table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Column {
@@ -239,6 +257,19 @@ pub struct SummaryTable {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_group_is_named_by_its_settings_its_variant_alone_and_none_for_unset() {
+        let key: Map<String, Value> = serde_json::from_value(serde_json::json!({
+            "agent.cost_limit": null, "env": "POCanon16-v0", "seq": 4, "variant": "SA(4)",
+        }))
+        .expect("a key");
+        assert_eq!(
+            group_label(&key),
+            "agent.cost_limit=none, env=POCanon16-v0, seq=4, SA(4)"
+        );
+        assert_eq!(group_label(&Map::new()), "all");
+    }
 
     #[test]
     fn charts_and_tables_round_trip_through_the_query() {

@@ -452,7 +452,7 @@ fn the_demo_runs_its_queue_to_the_end() {
     let svg = std::fs::read_to_string(dir.path().join("cost.svg")).expect("the SVG");
     assert!(
         svg.starts_with("<svg")
-            && svg.contains("agent.cost_limit=null")
+            && svg.contains("agent.cost_limit=none")
             && svg.contains("cost limit 5")
     );
     let csv = export(&[

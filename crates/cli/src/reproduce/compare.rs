@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::fmt::{self, Write as _};
 
-use polab_api::{ExperimentSpec, SummaryTable, VARIANT_PATH, set_path};
+use polab_api::{ExperimentSpec, SummaryTable, VARIANT_PATH, group_label, set_path};
 use serde::Deserialize;
 use serde_json::{Map, Value};
 
@@ -118,20 +118,6 @@ pub fn settings(
     settings
 }
 
-/// How a group key reads: the variant's name, then `path=value` for the rest.
-fn label(key: &Map<String, Value>) -> String {
-    key.iter()
-        .map(|(path, value)| match value {
-            Value::String(s) if path == VARIANT_PATH => s.clone(),
-            Value::String(s) => format!("{path}={s}"),
-            // The unconstrained limit, the thesis's infinity.
-            Value::Null => format!("{path}=none"),
-            other => format!("{path}={other}"),
-        })
-        .collect::<Vec<_>>()
-        .join(", ")
-}
-
 /// polab's groups from a summary table of the executions of `run`, the entry's experiment
 /// `thesis` at some budget.
 pub fn measured(
@@ -161,7 +147,7 @@ pub fn measured(
                 })
                 .collect();
             Measured {
-                label: label(&row.key),
+                label: group_label(&row.key),
                 settings: settings(thesis, run, &row.key, &resolve),
                 cells,
             }
@@ -197,7 +183,7 @@ pub fn planned(
     Ok(keys
         .iter()
         .map(|key| Measured {
-            label: label(key),
+            label: group_label(key),
             settings: settings(thesis, run, key, &resolve),
             cells: BTreeMap::new(),
         })

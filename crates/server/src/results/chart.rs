@@ -6,8 +6,7 @@ use std::sync::OnceLock;
 
 use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::prelude::*;
-use polab_api::{Band, Chart, GroupSeries, XAxis};
-use serde_json::{Map, Value};
+use polab_api::{Band, Chart, GroupSeries, XAxis, group_label};
 
 use super::latex;
 
@@ -47,20 +46,6 @@ pub struct Figure {
     pub lines: Vec<Line>,
     /// Horizontal dashed lines: the cost limits of the charted executions.
     pub limits: Vec<f64>,
-}
-
-/// A group's legend entry: its settings, or "all" for a single group of everything.
-pub fn group_label(key: &Map<String, Value>) -> String {
-    if key.is_empty() {
-        return "all".to_owned();
-    }
-    key.iter()
-        .map(|(path, value)| match value {
-            Value::String(s) => format!("{path}={s}"),
-            other => format!("{path}={other}"),
-        })
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 /// The exponential moving average of `values` with weight `w` on the past (0: unchanged).
@@ -416,7 +401,7 @@ fn register_font() -> Result<(), String> {
 mod tests {
     use super::*;
     use polab_api::{Aggregation, ChartStyle};
-    use serde_json::json;
+    use serde_json::{Value, json};
 
     fn group(key: Value, x: &[f64], mean: &[f64]) -> GroupSeries {
         GroupSeries {

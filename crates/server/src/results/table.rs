@@ -5,10 +5,9 @@
 
 use std::collections::BTreeMap;
 
-use polab_api::{Cell, Column, Row, SummaryTable, TableRequest, metrics};
+use polab_api::{Cell, Column, Row, SummaryTable, TableRequest, group_label, metrics};
 use serde_json::Value;
 
-use super::chart::group_label;
 use super::latex;
 use crate::store::GroupFigures;
 
