@@ -10,7 +10,7 @@ use crate::{
     Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
     ExecutionDetail, ExecutionFilter, ExecutionId, Experiment, ExperimentId, ExperimentSpec,
     Finish, Format, GroupSeries, Health, Heartbeat, HeartbeatResponse, Job, JobId, NewToken, Page,
-    RunEvent, Series, SummaryTable, TableRequest, Token, TokenRequest,
+    RunEvent, RunRequest, RunStarted, Series, SummaryTable, TableRequest, Token, TokenRequest,
 };
 
 /// Why a call failed.
@@ -185,6 +185,19 @@ impl Client {
     /// `POST /api/jobs/{id}/finish`: ends the attempt.
     pub async fn finish(&self, job: JobId, finish: &Finish) -> Result<Job, ClientError> {
         self.post(&format!("/api/jobs/{job}/finish"), finish).await
+    }
+
+    /// `POST /api/runs`: starts a run outside the queue, leased to this caller.
+    pub async fn start_run(&self, request: &RunRequest) -> Result<RunStarted, ClientError> {
+        self.post("/api/runs", request).await
+    }
+
+    /// The same client with another token (a run's, say).
+    pub fn with_token(&self, token: Token) -> Self {
+        Self {
+            token: Some(token),
+            ..self.clone()
+        }
     }
 
     /// `GET /api/executions`, filtered, sorted and paged.

@@ -77,6 +77,12 @@ pub struct ExperimentSpec {
     /// Only workers of this code version (git commit) may take the jobs.
     #[serde(default)]
     pub version: Option<String>,
+    /// A program to run instead of polab's agent, with its arguments (`["python", "train.py"]`):
+    /// the worker starts it with the job's configuration, which is then free-form (any table of
+    /// the program's hyperparameters).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(min_items = 1)]
+    pub command: Option<Vec<String>>,
 }
 
 /// One entry of [`ExperimentSpec::variants`].
@@ -277,6 +283,13 @@ pub struct ClaimRequest {
     /// The image the worker runs in, if any.
     #[serde(default)]
     pub image: Option<String>,
+    /// Whether the worker runs jobs that give a `command` (else it leaves them to others).
+    #[serde(default = "yes")]
+    pub commands: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// A job leased to a worker.
@@ -288,11 +301,61 @@ pub struct Claim {
     pub attempt: u32,
     /// The execution that records this attempt.
     pub execution_id: ExecutionId,
-    /// The resolved training configuration.
+    /// The resolved training configuration (a command's: as submitted).
     #[schema(value_type = Object)]
     pub config: Value,
     /// The lease runs out this many seconds after the claim or the last heartbeat.
     pub lease_seconds: f64,
+    /// The program to run, for a job that gives one; none: polab's agent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<Vec<String>>,
+    /// A token valid only for this attempt while it runs, for the program to report with: it
+    /// may upload this attempt's batches, renew its lease and end it, and nothing else.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<String>)]
+    pub token: Option<Token>,
+}
+
+/// A run started outside the queue (a script logging through polab's Python package): an
+/// experiment of one job, leased at once to the caller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RunRequest {
+    /// A name for people: not blank.
+    #[schema(
+        pattern = r"[^\t\n\v\f\r \u0085\u00a0\u1680\u2000-\u200a\u2028\u2029\u202f\u205f\u3000]"
+    )]
+    pub name: String,
+    /// Free labels to filter executions by.
+    #[serde(default)]
+    pub tags: Vec<String>,
+    /// The run's hyperparameters: any table, filtered and grouped by as a job's configuration.
+    #[serde(default = "empty_object")]
+    #[schema(value_type = Object)]
+    pub config: Value,
+    /// The run's seed.
+    #[serde(default, deserialize_with = "whole::one")]
+    #[schema(minimum = 0, maximum = 9223372036854775807_i64, format = Int64)]
+    pub seed: u64,
+}
+
+/// A run started: its ids and the attempt's lease, with the token to report it with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunStarted {
+    /// The experiment that holds the run.
+    pub experiment_id: ExperimentId,
+    /// The run's job: heartbeats, batches and the end go to it.
+    pub job_id: JobId,
+    /// The execution that records it.
+    pub execution_id: ExecutionId,
+    /// The attempt every later call names.
+    pub attempt: u32,
+    /// The lease runs out this many seconds after the start or the last heartbeat; a run whose
+    /// lease runs out fails (nothing runs it again).
+    pub lease_seconds: f64,
+    /// The attempt's token: it may upload the run's batches, renew its lease and end it.
+    #[schema(value_type = String)]
+    pub token: Token,
 }
 
 /// The answer to a claim: a job, or none when the queue holds nothing for this worker.

@@ -18,6 +18,7 @@ mod export;
 mod platform;
 mod reproduce;
 mod train;
+mod upload;
 
 /// Safe reinforcement learning in long-horizon, partially observable environments.
 #[derive(Debug, Parser)]
@@ -51,8 +52,11 @@ enum Command {
     Status(platform::StatusArgs),
     /// Check that a server answers (exit 0) or not (exit 1).
     Health(platform::HealthArgs),
-    /// Work a server's queue: claim jobs, train them, stream their metrics.
+    /// Work a server's queue: claim jobs, train them (or run their command), stream their
+    /// metrics.
     Work(Box<platform::WorkArgs>),
+    /// Send a run that polab's Python package kept on disk to a server, as a new run.
+    Upload(upload::UploadArgs),
     /// Export a chart or summary table from a server as SVG, LaTeX or CSV.
     #[command(subcommand)]
     Export(export::ExportCommand),
@@ -83,6 +87,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
         Command::Status(args) => platform::status(args),
         Command::Health(args) => platform::health(args),
         Command::Work(args) => platform::work(*args),
+        Command::Upload(args) => upload::run(args),
         Command::Export(command) => export::run(command),
         Command::Reproduce(args) => reproduce::run(*args),
     }

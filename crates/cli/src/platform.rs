@@ -139,6 +139,12 @@ pub struct WorkArgs {
     /// Exit once the queue is empty.
     #[arg(long)]
     exit_when_idle: bool,
+    /// Leave jobs that run a command (a program of the submitter's) to other workers.
+    #[arg(long)]
+    no_commands: bool,
+    /// Seconds a job's command has to exit after SIGTERM before it is killed.
+    #[arg(long, default_value_t = 10.0)]
+    grace_seconds: f64,
 }
 
 /// `polab demo`.
@@ -304,6 +310,10 @@ fn worker_config(args: &WorkArgs) -> anyhow::Result<WorkerConfig> {
         args.flush_seconds.is_finite() && args.flush_seconds > 0.0,
         "--flush-seconds must be positive"
     );
+    anyhow::ensure!(
+        args.grace_seconds.is_finite() && args.grace_seconds >= 0.0,
+        "--grace-seconds must be a number of seconds, 0 or more"
+    );
     let mut config = WorkerConfig::new(&args.server.server, args.server.token.clone());
     config.concurrency = args.concurrency;
     if let Some(dir) = &args.work_dir {
@@ -316,6 +326,8 @@ fn worker_config(args: &WorkArgs) -> anyhow::Result<WorkerConfig> {
     config.backend = args.backend.into();
     config.exit_when_idle = args.exit_when_idle;
     config.flush_every = Duration::from_secs_f64(args.flush_seconds);
+    config.commands = !args.no_commands;
+    config.grace = Duration::from_secs_f64(args.grace_seconds);
     Ok(config)
 }
 

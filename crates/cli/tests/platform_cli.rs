@@ -377,6 +377,7 @@ steps = -5"#,
                 worker: "w".into(),
                 version: "v".into(),
                 image: None,
+                commands: false,
             },
             Duration::from_secs(5),
         )

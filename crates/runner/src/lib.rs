@@ -1,26 +1,26 @@
-//! polab's worker: claims jobs from a server, trains each with polab-agents, streams its metrics
-//! in batches, renews its lease, and ends the attempt; stops cleanly when told to.
+//! polab's worker: claims jobs from a server, runs each (polab's agent, or the program the job
+//! names), renews its lease, and ends the attempt; stops cleanly when told to.
 //!
-//! One job per slot (`concurrency` slots). Each job trains on its own thread; the async side
-//! uploads and heartbeats. Metrics are buffered while the server is unreachable and sent, in
-//! order and numbered, when it is back; a batch the server already holds is stored once. When
-//! the worker is told to stop (SIGTERM, SIGINT), each job checkpoints into the work directory
-//! and is handed back to the queue; a later claim of it on this machine resumes from there.
+//! One job per slot (`concurrency` slots). An agent's job trains on its own thread while the
+//! async side uploads and heartbeats ([`agent`]); metrics are buffered while the server is
+//! unreachable and sent, in order and numbered, when it is back; a batch the server already
+//! holds is stored once. A command's job runs its program, which reports its own metrics with
+//! a token for its attempt alone ([`command`]). When the worker is told to stop (SIGTERM,
+//! SIGINT), an agent's job checkpoints into the work directory and a program is sent SIGTERM;
+//! either job is handed back to the queue, and a later claim of it on this machine finds its
+//! directory again.
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Duration;
 
-use polab_agents::events::{EpisodeRecord, Phase};
-use polab_agents::{Backend, Event, FileSink, RunEnd, Sink, TrainConfig, Trainer};
-use polab_api::{
-    Batch, Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Point, Token,
-    metrics,
-};
-use polab_envs::Registry;
-use serde_json::Value;
-use tokio::sync::{mpsc, watch};
+use polab_agents::Backend;
+use polab_api::{Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Outcome, Token};
+use tokio::sync::watch;
+
+mod agent;
+pub mod command;
 
 /// The code version a worker reports: the git commit it was built from (`build.rs`; the images
 /// pass it as `POLAB_VERSION`), else the crate's version.
@@ -54,6 +54,10 @@ pub struct WorkerConfig {
     pub flush_points: usize,
     /// Stop when the queue is empty rather than wait for more.
     pub exit_when_idle: bool,
+    /// Take jobs that run a command (a program of the user's) as well as polab's agent.
+    pub commands: bool,
+    /// How long a command has to exit after SIGTERM before it is killed.
+    pub grace: Duration,
 }
 
 impl WorkerConfig {
@@ -73,6 +77,8 @@ impl WorkerConfig {
             flush_every: Duration::from_secs(2),
             flush_points: 2000,
             exit_when_idle: false,
+            commands: true,
+            grace: Duration::from_secs(10),
         }
     }
 }
@@ -163,6 +169,7 @@ async fn run_slot(
         worker: format!("{}/{slot}", config.name),
         version: VERSION.to_owned(),
         image: config.image.clone(),
+        commands: config.commands,
     };
     let mut summary = WorkSummary::default();
     let mut tries = 0;
@@ -187,172 +194,20 @@ async fn run_slot(
     Ok(summary)
 }
 
-// Why a job's training was asked to stop.
+// Why a job was asked to stop.
 const KEEP_GOING: u8 = 0;
 const STOP_RELEASE: u8 = 1;
 const STOP_CANCEL: u8 = 2;
 const STOP_LOST: u8 = 3;
 
-/// Turns run events into metric points and the events stored beside them.
-#[derive(Debug, Default)]
-struct Metrics {
-    points: Vec<Point>,
-    events: Vec<Value>,
-}
-
-impl Metrics {
-    fn point(&mut self, name: &str, idx: u64, step: u64, wall_time: f64, value: f64) {
-        // An epoch without a finished episode has no training return: it has no point.
-        if value.is_finite() {
-            self.points.push(Point {
-                name: name.to_owned(),
-                idx: idx as i64,
-                step: step as i64,
-                wall_time,
-                value,
-            });
-        }
-    }
-
-    fn add(&mut self, event: &Event, wall_time: f64) {
-        match event {
-            Event::Progress { .. } => {}
-            Event::Episode(EpisodeRecord {
-                phase: Phase::Train,
-                step,
-                ret,
-                cost,
-                length,
-                ..
-            }) => {
-                // A training episode is known by the step it ended at: stable across resumes.
-                self.point(metrics::EPISODE_RETURN, *step, *step, wall_time, *ret);
-                self.point(metrics::EPISODE_COST, *step, *step, wall_time, *cost);
-                self.point(
-                    metrics::EPISODE_LENGTH,
-                    *step,
-                    *step,
-                    wall_time,
-                    *length as f64,
-                );
-            }
-            // Evaluation episodes are summarised by their epoch.
-            Event::Episode(_) => {}
-            Event::Epoch(e) => {
-                let mut p =
-                    |name: &str, value: f64| self.point(name, e.epoch, e.step, e.wall_time, value);
-                p(metrics::TEST_RETURN, e.test_return.mean);
-                p(metrics::TEST_RETURN_STD, e.test_return.std);
-                p(metrics::TEST_COST, e.test_cost.mean);
-                p(metrics::TEST_COST_STD, e.test_cost.std);
-                p(metrics::TRAIN_RETURN, e.train_return);
-                p(metrics::TRAIN_COST, e.train_cost);
-                p(metrics::ALPHA, e.alpha);
-                p(metrics::SIGMA, e.sigma);
-                p(metrics::LOSS_Q, e.q_loss);
-                p(metrics::LOSS_COST_Q, e.cost_q_loss);
-                p(metrics::LOSS_ACTOR, e.actor_loss);
-                p(metrics::ENTROPY, e.entropy);
-                p(metrics::COST_THRESHOLD, e.cost_threshold);
-                p(metrics::CUMULATIVE_RETURN, e.cumulative_return);
-                p(metrics::CUMULATIVE_COST, e.cumulative_cost);
-                p(metrics::STEPS_PER_SECOND, e.steps_per_second);
-                p(metrics::UPDATES, e.updates as f64);
-            }
-            Event::Finished {
-                step,
-                test_return,
-                test_cost,
-                train_return,
-                train_cost,
-                cumulative_return,
-                cumulative_cost,
-                wall_time,
-            } => {
-                let mut p = |name: &str, value: f64| self.point(name, 0, *step, *wall_time, value);
-                p(metrics::FINAL_TRAIN_RETURN, *train_return);
-                p(metrics::FINAL_TRAIN_COST, *train_cost);
-                p(metrics::FINAL_TEST_RETURN, test_return.mean);
-                p(metrics::FINAL_TEST_RETURN_STD, test_return.std);
-                p(metrics::FINAL_TEST_COST, test_cost.mean);
-                p(metrics::FINAL_TEST_COST_STD, test_cost.std);
-                p(metrics::FINAL_CUMULATIVE_RETURN, *cumulative_return);
-                p(metrics::FINAL_CUMULATIVE_COST, *cumulative_cost);
-                p(metrics::FINAL_WALL_TIME, *wall_time);
-                self.events
-                    .push(serde_json::to_value(event).unwrap_or_default());
-            }
-            Event::Started { .. } | Event::Checkpoint { .. } => {
-                self.events
-                    .push(serde_json::to_value(event).unwrap_or_default());
-            }
-        }
-    }
-}
-
-/// Sends the trainer's events to the uploader (and, through [`FileSink`], to the job's local log).
-struct ChannelSink {
-    events: mpsc::UnboundedSender<(Event, f64)>,
-    wall: f64,
-}
-
-impl Sink for ChannelSink {
-    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
-        if let Event::Epoch(e) = event {
-            self.wall = e.wall_time;
-        }
-        // The uploader outlives the trainer; a closed channel means the job is being abandoned.
-        let _ = self.events.send((event.clone(), self.wall));
-        Ok(())
-    }
-}
-
-/// The events of the job's earlier attempt on this machine, up to the checkpoint it resumes
-/// from: the new execution receives them first, so that it holds the whole run.
-fn earlier_events(dir: &Path, checkpoint_step: u64) -> Vec<Event> {
-    let Ok(text) = std::fs::read_to_string(dir.join("events.jsonl")) else {
-        return Vec::new();
-    };
-    let mut events = Vec::new();
-    for line in text.lines() {
-        let Ok(event) = serde_json::from_str::<Event>(line) else {
-            continue; // a line cut short by a crash
-        };
-        let step = match &event {
-            Event::Episode(e) => e.step,
-            Event::Epoch(e) => e.step,
-            Event::Checkpoint { step } | Event::Started { step, .. } => *step,
-            Event::Finished { .. } | Event::Progress { .. } => continue,
-        };
-        if step <= checkpoint_step {
-            events.push(event);
-        }
-    }
-    events
-}
-
-/// Builds the trainer for a claim: resumed from this machine's checkpoint of the same job and
-/// configuration when there is one, else fresh.
-fn trainer_for(
-    claim: &Claim,
-    dir: &Path,
-    backend: Backend,
-) -> Result<(Trainer, Vec<Event>), String> {
-    let config: TrainConfig =
-        serde_json::from_value(claim.config.clone()).map_err(|e| format!("configuration: {e}"))?;
-    let registry = Registry::standard();
-    let device = backend.device().map_err(|e| e.to_string())?;
-    if dir.join("checkpoint").exists()
-        && let Ok(trainer) = Trainer::resume(dir, &registry, &device)
-        && trainer.config() == &config
-    {
-        let earlier = earlier_events(dir, trainer.step());
-        return Ok((trainer, earlier));
-    }
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
-    let trainer = Trainer::new(config, &registry, &device, Some(dir)).map_err(|e| e.to_string())?;
-    Ok((trainer, Vec::new()))
+/// How a job's work ended, before the reason it was asked to stop (if any) is weighed.
+enum Ended {
+    /// Ran to the end.
+    Finished,
+    /// Stopped when asked.
+    Stopped,
+    /// Failed, for this reason.
+    Failed(String),
 }
 
 /// Calls the server until it answers, backing off while it is unreachable. `Err` when it
@@ -379,53 +234,24 @@ async fn run_job(
     config: &WorkerConfig,
     client: &Client,
     claim: Claim,
-    stop: watch::Receiver<bool>,
+    mut stop: watch::Receiver<bool>,
 ) -> Result<WorkSummary, WorkError> {
     let job = claim.job_id;
     let attempt = claim.attempt;
     tracing::info!(%job, attempt, "claimed");
     let dir = config.work_dir.join(format!("job-{job}"));
     let reason = Arc::new(AtomicU8::new(KEEP_GOING));
-    let stop_flag: Arc<OnceLock<Arc<AtomicBool>>> = Arc::default();
-    let (events_tx, mut events_rx) = mpsc::unbounded_channel();
-    let backend = config.backend;
-    let trainer_dir = dir.clone();
-    let trainer_claim = claim.clone();
-    let trainer_flag = stop_flag.clone();
-    let training = tokio::task::spawn_blocking(move || -> Result<RunEnd, String> {
-        let (mut trainer, earlier) = trainer_for(&trainer_claim, &trainer_dir, backend)?;
-        let _ = trainer_flag.set(trainer.stop_handle());
-        let mut channel = ChannelSink {
-            events: events_tx,
-            wall: 0.0,
-        };
-        for event in &earlier {
-            channel.emit(event).map_err(|e| e.to_string())?;
-        }
-        let mut file = FileSink::open(&trainer_dir).map_err(|e| e.to_string())?;
-        let mut sink = polab_agents::events::Tee(vec![&mut file, &mut channel]);
-        trainer.run(&mut sink).map_err(|e| e.to_string())
-    });
 
-    // Passes a stop (the worker's, or a cancel or lost lease from below) to the trainer, which
-    // checks its flag every step.
-    let control_reason = reason.clone();
-    let control = tokio::spawn(async move {
-        loop {
-            if *stop.borrow() {
-                let _ = control_reason.compare_exchange(
-                    KEEP_GOING,
-                    STOP_RELEASE,
-                    Ordering::Relaxed,
-                    Ordering::Relaxed,
-                );
-            }
-            if control_reason.load(Ordering::Relaxed) != KEEP_GOING
-                && let Some(flag) = stop_flag.get()
-            {
-                flag.store(true, Ordering::Relaxed);
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+    // The worker's stop is the job's too: it is handed back.
+    let stop_reason = reason.clone();
+    let stopper = tokio::spawn(async move {
+        if stop.wait_for(|s| *s).await.is_ok() {
+            let _ = stop_reason.compare_exchange(
+                KEEP_GOING,
+                STOP_RELEASE,
+                Ordering::Relaxed,
+                Ordering::Relaxed,
+            );
         }
     });
 
@@ -456,61 +282,26 @@ async fn run_job(
         }
     });
 
-    // Uploads: numbered batches, each sent until the server has it, in order.
-    let mut seq = 0;
-    let mut pending = Metrics::default();
-    let mut tick = tokio::time::interval(config.flush_every);
-    let mut open = true;
-    let mut lost = false;
-    while open {
-        let flush = tokio::select! {
-            received = events_rx.recv() => match received {
-                Some((event, wall)) => {
-                    pending.add(&event, wall);
-                    pending.points.len() >= config.flush_points
-                }
-                None => {
-                    open = false;
-                    true
-                }
-            },
-            _ = tick.tick() => true,
-        };
-        if !flush || lost || (pending.points.is_empty() && pending.events.is_empty()) {
-            continue;
-        }
-        let batch = Batch {
-            attempt,
-            seq,
-            points: std::mem::take(&mut pending.points),
-            events: std::mem::take(&mut pending.events),
-        };
-        match patiently(|| client.upload(job, &batch)).await {
-            Ok(_) => seq += 1,
-            Err(e) => {
-                // Fenced out (409) or refused: this attempt can no longer report.
-                tracing::warn!(%job, error = %e, "the server refused a batch");
-                reason.store(STOP_LOST, Ordering::Relaxed);
-                lost = true;
-            }
-        }
-    }
-    let ended = training.await.map_err(std::io::Error::other)?;
+    let ended = match &claim.command {
+        Some(command) => command::run(config, &claim, command, &dir, &reason).await,
+        None => agent::run(config, client, &claim, &dir, &reason).await,
+    };
     heartbeat.abort();
-    control.abort();
+    stopper.abort();
+    let ended = ended?;
     let why = reason.load(Ordering::Relaxed);
-    let (outcome, error) = match (&ended, why) {
-        _ if lost || why == STOP_LOST => {
+    let (outcome, error) = match (ended, why) {
+        (_, STOP_LOST) => {
             tracing::warn!(%job, attempt, "gave the job up: another attempt holds it");
             return Ok(WorkSummary {
                 lost: 1,
                 ..Default::default()
             });
         }
-        (Ok(RunEnd::Finished), _) => (Outcome::Succeeded, None),
-        (Ok(RunEnd::Stopped), STOP_CANCEL) => (Outcome::Cancelled, None),
-        (Ok(RunEnd::Stopped), _) => (Outcome::Released, None),
-        (Err(e), _) => (Outcome::Failed, Some(e.clone())),
+        (Ended::Finished, _) => (Outcome::Succeeded, None),
+        (Ended::Stopped, STOP_CANCEL) => (Outcome::Cancelled, None),
+        (Ended::Stopped, _) => (Outcome::Released, None),
+        (Ended::Failed(e), _) => (Outcome::Failed, Some(e)),
     };
     let finish = Finish {
         attempt,
@@ -528,7 +319,7 @@ async fn run_job(
         }
     }
     tracing::info!(%job, attempt, outcome = ?outcome, "finished");
-    // A finished job's checkpoints are of no more use; a released one's are resumed from.
+    // A finished job's directory is of no more use; a released one's is resumed from.
     if outcome != Outcome::Released {
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -540,79 +331,4 @@ async fn run_job(
         Outcome::Cancelled => summary.cancelled = 1,
     }
     Ok(summary)
-}
-
-#[cfg(test)]
-mod tests {
-    use polab_agents::events::{EpochRecord, Spread};
-
-    use super::*;
-
-    #[test]
-    fn events_become_points_and_missing_figures_no_point() {
-        let mut metrics = Metrics::default();
-        let episode = |phase, step| {
-            Event::Episode(EpisodeRecord {
-                phase,
-                epoch: 0,
-                step,
-                ret: 5.0,
-                cost: 1.0,
-                length: 30,
-            })
-        };
-        metrics.add(&episode(Phase::Train, 30), 0.5);
-        metrics.add(&episode(Phase::Test, 100), 0.5);
-        let epoch = EpochRecord {
-            epoch: 2,
-            step: 300,
-            updates: 250,
-            wall_time: 4.0,
-            steps_per_second: 75.0,
-            train_return: f64::NAN,
-            train_cost: f64::NAN,
-            test_return: Spread::of([1.0, 3.0]),
-            test_cost: Spread::of([0.0, 0.0]),
-            alpha: 0.5,
-            sigma: 0.0,
-            q_loss: 1.0,
-            cost_q_loss: f64::NAN,
-            actor_loss: -1.0,
-            entropy: 0.1,
-            cost_threshold: f64::NAN,
-            cumulative_return: 10.0,
-            cumulative_cost: 2.0,
-        };
-        metrics.add(&Event::Epoch(epoch), 4.0);
-        let names: Vec<(&str, i64, i64)> = metrics
-            .points
-            .iter()
-            .map(|p| (p.name.as_str(), p.idx, p.step))
-            .collect();
-        assert_eq!(
-            &names[..3],
-            [
-                ("episode/return", 30, 30),
-                ("episode/cost", 30, 30),
-                ("episode/length", 30, 30)
-            ]
-        );
-        assert!(names.contains(&("test/return", 2, 300)));
-        assert!(
-            !names
-                .iter()
-                .any(|(n, ..)| ["train/return", "loss/cost_q", "cost_threshold"].contains(n))
-        );
-        assert!(metrics.points.iter().all(|p| p.value.is_finite()));
-        let test_return = metrics
-            .points
-            .iter()
-            .find(|p| p.name == "test/return")
-            .expect("a point");
-        assert_eq!((test_return.value, test_return.wall_time), (2.0, 4.0));
-        assert!(
-            metrics.events.is_empty(),
-            "episodes and epochs travel as points only"
-        );
-    }
 }

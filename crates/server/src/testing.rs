@@ -200,6 +200,7 @@ pub fn claim_request(worker: &str) -> ClaimRequest {
         worker: worker.into(),
         version: "test".into(),
         image: None,
+        commands: true,
     }
 }
 

@@ -737,6 +737,7 @@ async fn a_pinned_job_goes_only_to_a_worker_of_its_version_and_image() {
             worker: "w".into(),
             version: version.into(),
             image: image.map(str::to_owned),
+            commands: true,
         };
         for other in [
             worker("def456", Some("ghcr.io/polab/worker:abc123")),

@@ -115,6 +115,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
                 worker: format!("bench-{w}"),
                 version: polab_runner::VERSION.into(),
                 image: None,
+                commands: false,
             };
             claims.push(
                 worker

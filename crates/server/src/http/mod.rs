@@ -66,6 +66,7 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::heartbeat))
         .routes(routes!(jobs::upload))
         .routes(routes!(jobs::finish))
+        .routes(routes!(jobs::start_run))
         .routes(routes!(executions::list_executions))
         .routes(routes!(results::aggregate))
         .routes(routes!(results::chart))

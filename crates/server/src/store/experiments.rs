@@ -14,6 +14,22 @@ use crate::Resolve;
 
 const JOB_COLUMNS: &str = "id, experiment_id, state, attempt, params, env, encoder, seed, error";
 
+/// A command as stored (JSON text), once it is known to be one a worker can start.
+fn check_command(command: &[String]) -> Result<String> {
+    match command.first() {
+        None => Err(StoreError::Invalid(
+            "`command` must name a program: it is empty".into(),
+        )),
+        Some(program) if program.trim().is_empty() => Err(StoreError::Invalid(
+            "`command` must name a program: its first word is blank".into(),
+        )),
+        _ if command.iter().any(|word| word.contains('\0')) => Err(StoreError::Invalid(
+            "`command` holds a NUL character, which no program can receive".into(),
+        )),
+        _ => serde_json::to_string(command).map_err(|e| StoreError::Invalid(e.to_string())),
+    }
+}
+
 fn job(row: &AnyRow) -> Result<polab_api::Job> {
     Ok(polab_api::Job {
         id: JobId(row.try_get("id")?),
@@ -36,10 +52,35 @@ impl Store {
         spec: &ExperimentSpec,
         resolve: &dyn Resolve,
     ) -> Result<Experiment> {
+        let mut tx = self.pool.begin().await?;
+        // A command's configuration is its own business: it is stored as submitted.
+        let resolve = spec.command.is_none().then_some(resolve);
+        let (id, _) = self
+            .insert_experiment(&mut tx, spec, resolve, false)
+            .await?;
+        tx.commit().await?;
+        self.experiment(id).await
+    }
+
+    /// Stores an experiment and its jobs in `tx`, each configuration resolved by `resolve` or,
+    /// without one, stored as given (`external`: jobs no worker claims, as a run started by its
+    /// own script); the experiment's id and its jobs' ids, in order.
+    pub(super) async fn insert_experiment(
+        &self,
+        tx: &mut sqlx::Transaction<'static, sqlx::Any>,
+        spec: &ExperimentSpec,
+        resolve: Option<&dyn Resolve>,
+        external: bool,
+    ) -> Result<(ExperimentId, Vec<JobId>)> {
         let jobs: Vec<JobSpec> = spec.expand().map_err(StoreError::Invalid)?;
+        let command = spec.command.as_deref().map(check_command).transpose()?;
         let mut resolved = Vec::with_capacity(jobs.len());
         for (k, job) in jobs.into_iter().enumerate() {
-            let config = resolve.resolve(job.config).map_err(|e| {
+            let config = match resolve {
+                Some(resolve) => resolve.resolve(job.config),
+                None => Ok(job.config),
+            };
+            let config = config.map_err(|e| {
                 let point: Vec<String> = job
                     .params
                     .iter()
@@ -47,14 +88,20 @@ impl Store {
                     .collect();
                 StoreError::Invalid(format!("job {} ({}): {e}", k + 1, point.join(", ")))
             })?;
+            // polab's agent always names an environment and an encoder; another learner's
+            // configuration may name them at the same paths, to be filtered by them alike.
             let text = |path: &str| {
-                flatten(&config)
+                let found = flatten(&config)
                     .into_iter()
                     .find(|(p, _)| p == path)
-                    .and_then(|(_, v)| v.as_str().map(str::to_owned))
-                    .ok_or_else(|| {
-                        StoreError::Invalid(format!("the resolved configuration lacks `{path}`"))
-                    })
+                    .and_then(|(_, v)| v.as_str().map(str::to_owned));
+                match found {
+                    Some(text) => Ok(text),
+                    None if resolve.is_none() => Ok(String::new()),
+                    None => Err(StoreError::Invalid(format!(
+                        "the resolved configuration lacks `{path}`"
+                    ))),
+                }
             };
             resolved.push((
                 text(ENV_PATH)?,
@@ -65,7 +112,6 @@ impl Store {
             ));
         }
         let now = now_ms();
-        let mut tx = self.pool.begin().await?;
         let spec_text =
             serde_json::to_string(spec).map_err(|e| StoreError::Invalid(e.to_string()))?;
         let id: i64 = sqlx::query(
@@ -74,7 +120,7 @@ impl Store {
         .bind(&spec.name)
         .bind(&spec_text)
         .bind(now)
-        .fetch_one(&mut *tx)
+        .fetch_one(&mut **tx)
         .await?
         .try_get("id")?;
         let mut tags = spec.tags.clone();
@@ -82,7 +128,7 @@ impl Store {
         tags.dedup();
         insert_rows(
             self.dialect,
-            &mut tx,
+            tx,
             "INSERT INTO experiment_tags (experiment_id, tag) VALUES ",
             "",
             tags.into_iter()
@@ -90,6 +136,7 @@ impl Store {
                 .collect(),
         )
         .await?;
+        let mut job_ids = Vec::with_capacity(resolved.len());
         for (env, encoder, params, seed, config) in resolved {
             // The settings executions filter and group by: the resolved configuration's, and
             // the variant's name, which is no setting of the configuration.
@@ -99,8 +146,10 @@ impl Store {
             }
             let job: i64 = sqlx::query(
                 "INSERT INTO jobs (experiment_id, state, priority, max_attempts, pin_image, \
-                 pin_version, env, encoder, seed, params, config, created_at, updated_at) \
-                 VALUES ($1, $12, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $11) RETURNING id",
+                 pin_version, env, encoder, seed, params, config, created_at, updated_at, \
+                 command, external) \
+                 VALUES ($1, $12, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $11, $13, $14) \
+                 RETURNING id",
             )
             .bind(id)
             .bind(spec.priority)
@@ -114,12 +163,15 @@ impl Store {
             .bind(config.to_string())
             .bind(now)
             .bind(JobState::Queued.as_str())
-            .fetch_one(&mut *tx)
+            .bind(command.clone())
+            .bind(i64::from(external))
+            .fetch_one(&mut **tx)
             .await?
             .try_get("id")?;
+            job_ids.push(JobId(job));
             insert_rows(
                 self.dialect,
-                &mut tx,
+                tx,
                 "INSERT INTO job_params (job_id, path, value) VALUES ",
                 "",
                 settings
@@ -131,8 +183,7 @@ impl Store {
             )
             .await?;
         }
-        tx.commit().await?;
-        self.experiment(ExperimentId(id)).await
+        Ok((ExperimentId(id), job_ids))
     }
 
     async fn job_counts(

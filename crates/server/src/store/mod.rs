@@ -31,6 +31,7 @@ mod tokens;
 pub use aggregate::GroupFigures;
 pub use queue::Expired;
 pub use sql::Dialect;
+pub(crate) use tokens::ATTEMPT_PREFIX;
 pub use tokens::{create_token, hash_token};
 
 /// Why a store operation failed.

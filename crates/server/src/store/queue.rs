@@ -5,12 +5,15 @@
 use std::time::Duration;
 
 use polab_api::{
-    Claim, ClaimRequest, ExecutionId, ExecutionState, Experiment, ExperimentId, Finish, JobId,
-    JobState, Outcome,
+    Claim, ClaimRequest, ExecutionId, ExecutionState, Experiment, ExperimentId, ExperimentSpec,
+    Finish, JobId, JobState, Outcome, RunRequest, RunStarted, Token,
 };
 use sqlx::Row;
 
-use super::{Result, Store, StoreError, json, millis, now_ms, parse};
+use super::tokens::{ATTEMPT_PREFIX, new_secret};
+use super::{Result, Store, StoreError, hash_token, json, millis, now_ms, parse};
+
+type AnyQuery<'q> = sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>>;
 
 /// What the queue did to expired leases.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -116,37 +119,107 @@ impl Store {
             return Err(StoreError::Invalid("a worker needs a name".into()));
         }
         self.expire_leases().await?;
-        let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        let claim_sql = format!(
-            "UPDATE jobs SET state = $6, attempt = attempt + 1, worker = $1, \
-               lease_until = $2, updated_at = $3 \
-             WHERE id = (SELECT id FROM jobs WHERE state = $7 \
-                 AND (pin_image IS NULL OR pin_image = $4) \
-                 AND (pin_version IS NULL OR pin_version = $5) \
-                 ORDER BY priority DESC, id LIMIT 1 {}) \
-             RETURNING id, experiment_id, attempt, env, encoder, seed, config",
+        let next = format!(
+            "(SELECT id FROM jobs WHERE state = $5 AND external = 0 \
+                 AND (pin_image IS NULL OR pin_image = $6) \
+                 AND (pin_version IS NULL OR pin_version = $7) \
+                 AND (command IS NULL OR $8 = 1) \
+                 ORDER BY priority DESC, id LIMIT 1 {})",
             self.dialect.claim_lock()
         );
-        let Some(row) = sqlx::query(&claim_sql)
+        let claim = self
+            .lease(&mut tx, &next, request, lease, |q| {
+                q.bind(request.image.clone())
+                    .bind(request.version.clone())
+                    .bind(i64::from(request.commands))
+            })
+            .await?;
+        tx.commit().await?;
+        Ok(claim)
+    }
+
+    /// Starts a run outside the queue: an experiment of one job, already leased to the caller,
+    /// that fails when its lease runs out (nothing could run it again).
+    pub async fn start_run(&self, request: &RunRequest, lease: Duration) -> Result<RunStarted> {
+        let spec = ExperimentSpec {
+            name: request.name.clone(),
+            tags: request.tags.clone(),
+            config: request.config.clone(),
+            grid: Default::default(),
+            variants: Vec::new(),
+            seeds: vec![request.seed],
+            priority: 0,
+            max_attempts: 1,
+            image: None,
+            version: None,
+            command: None,
+        };
+        let mut tx = self.pool.begin().await?;
+        let (experiment_id, jobs) = self.insert_experiment(&mut tx, &spec, None, true).await?;
+        let caller = ClaimRequest {
+            worker: format!("run {}", request.name.trim()),
+            version: String::new(),
+            image: None,
+            commands: false,
+        };
+        let claim = self
+            .lease(&mut tx, "$6", &caller, lease, |q| q.bind(jobs[0].0))
+            .await?
+            .ok_or_else(|| StoreError::Invalid("the run's job vanished".into()))?;
+        tx.commit().await?;
+        Ok(RunStarted {
+            experiment_id,
+            job_id: claim.job_id,
+            execution_id: claim.execution_id,
+            attempt: claim.attempt,
+            lease_seconds: claim.lease_seconds,
+            token: claim
+                .token
+                .ok_or_else(|| StoreError::Invalid("a run's attempt has a token".into()))?,
+        })
+    }
+
+    /// Leases the job `pick` selects (SQL for its id, whose parameters from `$6` on `bind`
+    /// binds; `$5` is the queued state) to `request`'s
+    /// worker and opens its execution; a job that runs a command, or a run, gets a token for
+    /// its attempt.
+    async fn lease(
+        &self,
+        tx: &mut sqlx::Transaction<'static, sqlx::Any>,
+        pick: &str,
+        request: &ClaimRequest,
+        lease: Duration,
+        bind: impl for<'q> FnOnce(AnyQuery<'q>) -> AnyQuery<'q>,
+    ) -> Result<Option<Claim>> {
+        let now = now_ms();
+        let claim_sql = format!(
+            "UPDATE jobs SET state = $4, attempt = attempt + 1, worker = $1, \
+               lease_until = $2, updated_at = $3 \
+             WHERE id = {pick} AND state = $5 \
+             RETURNING id, experiment_id, attempt, env, encoder, seed, config, command, external"
+        );
+        let query = sqlx::query(&claim_sql)
             .bind(&request.worker)
             .bind(now + millis(lease))
             .bind(now)
-            .bind(request.image.clone())
-            .bind(&request.version)
             .bind(JobState::Running.as_str())
-            .bind(JobState::Queued.as_str())
-            .fetch_optional(&mut *tx)
-            .await?
-        else {
+            .bind(JobState::Queued.as_str());
+        let Some(row) = bind(query).fetch_optional(&mut **tx).await? else {
             return Ok(None);
         };
+        let command: Option<Vec<String>> = row
+            .try_get::<Option<String>, _>("command")?
+            .map(|text| json(&text))
+            .transpose()?;
+        let secret = (command.is_some() || row.try_get::<i64, _>("external")? != 0)
+            .then(|| new_secret(ATTEMPT_PREFIX));
         let job_id: i64 = row.try_get("id")?;
         let attempt: i64 = row.try_get("attempt")?;
         let execution_id: i64 = sqlx::query(
             "INSERT INTO executions (job_id, experiment_id, attempt, state, worker, version, \
-             image, env, encoder, seed, started_at) \
-             VALUES ($1, $2, $3, $11, $4, $5, $6, $7, $8, $9, $10) RETURNING id",
+             image, env, encoder, seed, started_at, token_hash) \
+             VALUES ($1, $2, $3, $11, $4, $5, $6, $7, $8, $9, $10, $12) RETURNING id",
         )
         .bind(job_id)
         .bind(row.try_get::<i64, _>("experiment_id")?)
@@ -159,16 +232,18 @@ impl Store {
         .bind(row.try_get::<i64, _>("seed")?)
         .bind(now)
         .bind(ExecutionState::Running.as_str())
-        .fetch_one(&mut *tx)
+        .bind(secret.as_deref().map(hash_token))
+        .fetch_one(&mut **tx)
         .await?
         .try_get("id")?;
-        tx.commit().await?;
         Ok(Some(Claim {
             job_id: JobId(job_id),
             attempt: attempt as u32,
             execution_id: ExecutionId(execution_id),
             config: json(&row.try_get::<String, _>("config")?)?,
             lease_seconds: lease.as_secs_f64(),
+            command,
+            token: secret.map(Token::new),
         }))
     }
 
@@ -231,6 +306,19 @@ impl Store {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
         let execution = Self::leased_execution(&mut tx, job, finish.attempt).await?;
+        if finish.outcome == Outcome::Released {
+            let external: i64 = sqlx::query("SELECT external FROM jobs WHERE id = $1")
+                .bind(job.0)
+                .fetch_one(&mut *tx)
+                .await?
+                .try_get("external")?;
+            if external != 0 {
+                return Err(StoreError::Invalid(format!(
+                    "job {job} is a run started outside the queue: it cannot be handed back, \
+                     for nothing would run it again"
+                )));
+            }
+        }
         sqlx::query(
             "UPDATE jobs SET state = $2, error = $3, worker = NULL, lease_until = NULL, \
              updated_at = $4 WHERE id = $1",

@@ -1,6 +1,6 @@
 //! API tokens: a secret made once and shown once, stored by its hash.
 
-use polab_api::{NewToken, Role, Token, TokenId};
+use polab_api::{ExecutionState, JobId, NewToken, Role, Token, TokenId};
 use rand::RngCore;
 use sha2::{Digest, Sha256};
 use sqlx::Row;
@@ -16,13 +16,22 @@ pub fn hash_token(secret: &str) -> String {
         .collect()
 }
 
-/// Creates a token; its secret is in the answer and nowhere else.
-pub async fn create_token(store: &Store, role: Role, name: &str) -> Result<NewToken> {
+/// The prefix of an attempt's token, which is looked up among the running attempts rather than
+/// among the API tokens.
+pub(crate) const ATTEMPT_PREFIX: &str = "polab_attempt_";
+
+/// 256 random bits in hex after `prefix`.
+pub(super) fn new_secret(prefix: &str) -> String {
     let mut bytes = [0u8; 32];
     rand::rng().fill_bytes(&mut bytes);
-    let secret: String = std::iter::once("polab_".to_owned())
+    std::iter::once(prefix.to_owned())
         .chain(bytes.iter().map(|b| format!("{b:02x}")))
-        .collect();
+        .collect()
+}
+
+/// Creates a token; its secret is in the answer and nowhere else.
+pub async fn create_token(store: &Store, role: Role, name: &str) -> Result<NewToken> {
+    let secret = new_secret("polab_");
     let id = store.create_token(&hash_token(&secret), role, name).await?;
     Ok(NewToken {
         id,
@@ -45,6 +54,22 @@ impl Store {
         .await?
         .try_get("id")
         .map(TokenId)?)
+    }
+
+    /// The job and attempt whose token has this hash, while that attempt runs.
+    pub async fn token_attempt(&self, hash: &str) -> Result<Option<(JobId, u32)>> {
+        sqlx::query("SELECT job_id, attempt FROM executions WHERE token_hash = $1 AND state = $2")
+            .bind(hash)
+            .bind(ExecutionState::Running.as_str())
+            .fetch_optional(&self.pool)
+            .await?
+            .map(|row| {
+                Ok((
+                    JobId(row.try_get("job_id")?),
+                    row.try_get::<i64, _>("attempt")? as u32,
+                ))
+            })
+            .transpose()
     }
 
     /// The role of the token with this hash, if there is one.
