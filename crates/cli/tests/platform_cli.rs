@@ -56,6 +56,16 @@ impl Drop for Worker {
 }
 
 fn worker(server: &str, token: &str, dir: &Path, name: &str, exit_when_idle: bool) -> Worker {
+    let idle: &[&str] = if exit_when_idle {
+        &["--exit-when-idle"]
+    } else {
+        &[]
+    };
+    worker_with(server, token, dir, name, idle)
+}
+
+/// `polab work` with these extra arguments.
+fn worker_with(server: &str, token: &str, dir: &Path, name: &str, extra: &[&str]) -> Worker {
     let mut command = Command::new(POLAB);
     command
         .args([
@@ -69,12 +79,10 @@ fn worker(server: &str, token: &str, dir: &Path, name: &str, exit_when_idle: boo
         ])
         .arg("--work-dir")
         .arg(dir)
+        .args(extra)
         .env("POLAB_TOKEN", token)
         .env("RUST_LOG", "warn")
         .stdin(Stdio::null());
-    if exit_when_idle {
-        command.arg("--exit-when-idle");
-    }
     Worker(command.spawn().expect("polab work starts"))
 }
 
@@ -287,6 +295,130 @@ async fn sigterm_hands_the_job_back_and_it_resumes_from_the_checkpoint() {
         "resumed, not restarted: {resumed_at:?}"
     );
     assert!(grace < Duration::from_secs(20), "{grace:?}");
+}
+
+/// An experiment whose jobs run `sh -c script`.
+async fn submit_script(s: &TestServer, script: &str, seeds: &[u64]) -> ExperimentId {
+    let spec = polab_server::testing::spec(serde_json::json!({
+        "name": "script", "command": ["sh", "-c", script], "seeds": seeds,
+        "config": {"lr": 0.5, "env": "polab/POCanon16-v0"},
+    }));
+    s.submitter.submit(&spec).await.expect("submitted").id
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_output() {
+    let (s, _db) = platform(Duration::from_secs(10)).await;
+    let token = worker_token(&s).await;
+    // Checks what it is given: the config twice, the seed, an attempt's token (never the
+    // worker's), a directory of its own; then exits with its seed less one.
+    let script = r#"
+        echo "seed $POLAB_SEED of job $POLAB_JOB_ID, attempt $POLAB_ATTEMPT"
+        test "$(cat "$POLAB_CONFIG_FILE")" = "$POLAB_CONFIG" || exit 9
+        case "$POLAB_CONFIG" in *'"lr":0.5'*) ;; *) exit 8 ;; esac
+        case "$POLAB_TOKEN" in polab_attempt_*) ;; *) exit 7 ;; esac
+        test -d "$POLAB_WORK_DIR" && test -n "$POLAB_SERVER" || exit 6
+        echo "about to end" >&2
+        exit $((POLAB_SEED - 1))"#;
+    let experiment = submit_script(&s, script, &[1, 3]).await;
+    let missing = polab_server::testing::spec(serde_json::json!({
+        "name": "missing", "command": ["no-such-program-here", "--flag"],
+    }));
+    let missing = s.submitter.submit(&missing).await.expect("submitted").id;
+    let dir = tempfile::tempdir().expect("dir");
+    let mut w = worker(&s.url(), &token, dir.path(), "w", true);
+    assert!(wait_exit(&mut w, Duration::from_secs(60)).success());
+
+    let jobs = s.anonymous.jobs(experiment).await.expect("jobs");
+    assert_eq!(jobs[0].state, JobState::Succeeded, "{:?}", jobs[0].error);
+    assert_eq!(jobs[1].state, JobState::Failed);
+    let error = jobs[1].error.clone().unwrap_or_default();
+    assert!(error.contains("exited with status 2"), "{error}");
+    assert!(
+        error.contains("seed 3 of job 2, attempt 1") && error.ends_with("about to end"),
+        "the end of its output: {error}"
+    );
+    let jobs = s.anonymous.jobs(missing).await.expect("jobs");
+    assert_eq!(jobs[0].state, JobState::Failed);
+    let error = jobs[0].error.clone().unwrap_or_default();
+    assert!(
+        error.contains("cannot start `no-such-program-here`"),
+        "{error}"
+    );
+    let runs = executions(&s.anonymous, experiment).await;
+    assert_eq!(runs[0].env, "polab/POCanon16-v0");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_reaches_a_command_which_is_killed_after_its_grace_and_the_job_is_handed_back() {
+    let (s, _db) = platform(Duration::from_secs(10)).await;
+    let token = worker_token(&s).await;
+    let dir = tempfile::tempdir().expect("dir");
+    // One program stops when asked, the other ignores SIGTERM and is killed after the grace.
+    for (script, grace) in [
+        (
+            "trap 'echo stopping; exit 3' TERM; echo up; while :; do sleep 0.05; done",
+            "30",
+        ),
+        ("trap '' TERM; echo up; while :; do sleep 0.05; done", "0.5"),
+    ] {
+        let experiment = submit_script(&s, script, &[1]).await;
+        let mut w = worker_with(
+            &s.url(),
+            &token,
+            dir.path(),
+            "w",
+            &["--grace-seconds", grace],
+        );
+        until("the command to run", Duration::from_secs(20), || async {
+            s.anonymous.jobs(experiment).await.expect("jobs")[0].state == JobState::Running
+        })
+        .await;
+        // The program is up once its output log has a line.
+        let log = dir.path().join(format!(
+            "job-{}/output.log",
+            s.anonymous.jobs(experiment).await.expect("jobs")[0].id
+        ));
+        until(
+            "the program's first line",
+            Duration::from_secs(20),
+            || async { std::fs::read_to_string(&log).is_ok_and(|t| t.contains("up")) },
+        )
+        .await;
+        let stopped = Instant::now();
+        w.terminate();
+        assert!(wait_exit(&mut w, Duration::from_secs(20)).success());
+        let jobs = s.anonymous.jobs(experiment).await.expect("jobs");
+        assert_eq!(jobs[0].state, JobState::Queued, "handed back: {script}");
+        assert_eq!(
+            executions(&s.anonymous, experiment).await[0].state,
+            ExecutionState::Released
+        );
+        let waited = stopped.elapsed();
+        assert!(waited < Duration::from_secs(10), "{waited:?}: {script}");
+        s.submitter.cancel(experiment).await.expect("cancelled");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_command_is_stopped_and_its_job_cancelled() {
+    let (s, _db) = platform(Duration::from_millis(600)).await;
+    let token = worker_token(&s).await;
+    let experiment = submit_script(&s, "while :; do sleep 0.05; done", &[1]).await;
+    let dir = tempfile::tempdir().expect("dir");
+    let mut w = worker(&s.url(), &token, dir.path(), "w", true);
+    until("the command to run", Duration::from_secs(20), || async {
+        s.anonymous.jobs(experiment).await.expect("jobs")[0].state == JobState::Running
+    })
+    .await;
+    s.submitter.cancel(experiment).await.expect("cancelled");
+    assert!(wait_exit(&mut w, Duration::from_secs(20)).success());
+    let jobs = s.anonymous.jobs(experiment).await.expect("jobs");
+    assert_eq!(jobs[0].state, JobState::Cancelled);
+    assert_eq!(
+        executions(&s.anonymous, experiment).await[0].state,
+        ExecutionState::Cancelled
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
