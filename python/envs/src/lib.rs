@@ -119,7 +119,8 @@ struct NativeEnv {
     frame_high: Vec<f32>,
     action_dim: usize,
     window: usize,
-    // Gymnasium may hand an environment to another thread; the lock is never contended.
+    // PyO3 needs a class to be Sync (Python may call it from any thread); one Python
+    // environment is stepped by one caller at a time, so the lock is never contended.
     state: Mutex<State>,
 }
 

@@ -260,3 +260,17 @@ def test_actions_of_any_numeric_type_are_taken_as_float32() -> None:
     as_float64 = env.step(np.array([0.25]))[0]
     assert as_list.dtype == np.float32
     assert np.array_equal(as_list, as_float64)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_environments_step_polab_ids_and_stack_their_costs(mode: str) -> None:
+    envs = gymnasium.make_vec(
+        "polab/POCanon16-v0", num_envs=2, vectorization_mode=mode, window="seq_length"
+    )
+    obs, _ = envs.reset(seed=1)
+    assert obs.shape == (2, 16, 3)
+    obs, rewards, _, _, info = envs.step(np.zeros((2, 1), np.float32))
+    assert obs.shape == (2, 16, 3)
+    assert rewards.shape == (2,)
+    assert info["cost"].shape == (2,)
+    envs.close()
