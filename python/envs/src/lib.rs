@@ -7,7 +7,7 @@
 
 use std::sync::{Mutex, MutexGuard, OnceLock};
 
-use polab_envs::{Controller, Env, EnvError, EnvSpec, Params, Registry, Window, bridge};
+use polab_envs::{Controller, Env, EnvError, EnvSpec, Params, Registry, Window, bridge, rollout};
 use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::{PyKeyError, PyNotImplementedError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -58,6 +58,15 @@ fn native_spec(id: &str) -> PyResult<EnvSpec> {
     Ok(spec)
 }
 
+/// The spec of the native id `id` with `params_json` (a JSON object) applied: the keys
+/// `seq_length` and `max_episode_steps` set those, every other key a parameter of its kind.
+fn overridden_spec(id: &str, params_json: &str) -> PyResult<EnvSpec> {
+    let overrides: Params = serde_json::from_str(params_json).map_err(|e| {
+        PyValueError::new_err(format!("parameters of `{id}` are not a JSON object: {e}"))
+    })?;
+    native_spec(id)?.with_overrides(&overrides).map_err(to_py)
+}
+
 /// Every native id of polab's registry, in registration order.
 #[pyfunction]
 fn ids() -> Vec<String> {
@@ -74,6 +83,39 @@ fn ids() -> Vec<String> {
 fn spec_json(id: &str) -> PyResult<String> {
     let spec = native_spec(id)?;
     serde_json::to_string(&spec).map_err(|e| PyValueError::new_err(e.to_string()))
+}
+
+/// Runs the heuristic controller of the native id `id` (with the overrides `params_json`) for
+/// `episodes` episodes, as `polab envs rollout` does, without the GIL: the first episode is
+/// reset with `seed`, the others continue its stream. Returns `(return, cost, length)` of each.
+#[pyfunction]
+#[pyo3(signature = (id, episodes, seed, params_json = "{}"))]
+fn heuristic_episodes(
+    py: Python<'_>,
+    id: &str,
+    episodes: usize,
+    seed: u64,
+    params_json: &str,
+) -> PyResult<Vec<(f64, f64, usize)>> {
+    let spec = overridden_spec(id, params_json)?;
+    let mut env = registry().build(&spec).map_err(to_py)?;
+    let mut heuristic = env.heuristic().ok_or_else(|| {
+        PyNotImplementedError::new_err(format!("`{id}` has no heuristic controller"))
+    })?;
+    let run = py.detach(|| {
+        rollout::run_episodes(
+            env.as_mut(),
+            heuristic.as_mut(),
+            spec.seq_length,
+            episodes,
+            seed,
+        )
+    });
+    Ok(run
+        .map_err(to_py)?
+        .into_iter()
+        .map(|episode| (episode.ret, episode.cost, episode.length))
+        .collect())
 }
 
 /// Which frames an observation holds.
@@ -134,17 +176,12 @@ impl NativeEnv {
 
 #[pymethods]
 impl NativeEnv {
-    /// Builds the native id `id` with `params_json` (a JSON object) over its registered spec:
-    /// the keys `seq_length` and `max_episode_steps` set those, every other key a parameter of
-    /// its kind. Observations hold the last `window` frames, or L (`seq_length`) when `window`
-    /// is None.
+    /// Builds the native id `id` with the overrides `params_json` (see `overridden_spec`).
+    /// Observations hold the last `window` frames, or L (`seq_length`) when `window` is None.
     #[new]
     #[pyo3(signature = (id, params_json = "{}", window = Some(1)))]
     fn new(id: &str, params_json: &str, window: Option<usize>) -> PyResult<Self> {
-        let overrides: Params = serde_json::from_str(params_json).map_err(|e| {
-            PyValueError::new_err(format!("parameters of `{id}` are not a JSON object: {e}"))
-        })?;
-        let spec = native_spec(id)?.with_overrides(&overrides).map_err(to_py)?;
+        let spec = overridden_spec(id, params_json)?;
         let env = registry().build(&spec).map_err(to_py)?;
         let window = window.unwrap_or(spec.seq_length);
         if window == 0 {
@@ -280,12 +317,13 @@ impl NativeEnv {
     }
 }
 
-/// polab's environments: [`NativeEnv`], the native ids and their specs.
+/// polab's environments: [`NativeEnv`], the native ids, their specs and their heuristics.
 #[pymodule]
 #[pyo3(name = "_native")]
 fn polab_envs_native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_class::<NativeEnv>()?;
     module.add_function(wrap_pyfunction!(ids, module)?)?;
     module.add_function(wrap_pyfunction!(spec_json, module)?)?;
+    module.add_function(wrap_pyfunction!(heuristic_episodes, module)?)?;
     Ok(())
 }

@@ -274,3 +274,29 @@ def test_vector_environments_step_polab_ids_and_stack_their_costs(mode: str) -> 
     assert rewards.shape == (2,)
     assert info["cost"].shape == (2,)
     envs.close()
+
+
+@pytest.mark.parametrize("env_id", ["POCanon16-v0", "Pendulum-v1", "POMove2d-v0", "POFlowers40-v0"])
+def test_the_heuristic_from_python_runs_the_episodes_of_polab_s_own_rollout(env_id: str) -> None:
+    env = gymnasium.make(f"polab/{env_id}", window=2)
+    stepped = []
+    for number in range(3):
+        # The first episode is seeded, the others continue its stream, as in polab's rollout.
+        env.reset(seed=4 if number == 0 else None)
+        ret, cost, length = 0.0, 0.0, 0
+        while True:
+            action = env.unwrapped.heuristic_action()  # type: ignore[attr-defined]
+            _, reward, terminated, truncated, info = env.step(action)
+            ret, cost, length = ret + float(reward), cost + info["cost"], length + 1
+            if terminated or truncated:
+                break
+        stepped.append(polab_envs.Episode(ret, cost, length))
+    assert polab_envs.heuristic_episodes(env_id, episodes=3, seed=4) == stepped
+
+
+def test_heuristic_episodes_take_parameters_and_refuse_bad_ones() -> None:
+    light = polab_envs.heuristic_episodes("Pendulum-v1", seed=0, gravity=2.0)
+    assert light != polab_envs.heuristic_episodes("Pendulum-v1", seed=0)
+    assert light[0].length == 200
+    with pytest.raises(ValueError, match="unknown field `gravityy`"):
+        polab_envs.heuristic_episodes("Pendulum-v1", gravityy=2.0)

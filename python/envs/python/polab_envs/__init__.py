@@ -18,14 +18,23 @@ Gymnasium's MuJoCo environments with a wrapper and are not registered here.
 from __future__ import annotations
 
 import json
-from typing import Any, TypedDict
+from typing import Any, NamedTuple, TypedDict
 
 import gymnasium
 
 from polab_envs import _native
-from polab_envs._env import PolabEnv
+from polab_envs._env import PolabEnv, params_json
 
-__all__ = ["NAMESPACE", "EnvSpec", "PolabEnv", "ids", "register", "spec"]
+__all__ = [
+    "NAMESPACE",
+    "EnvSpec",
+    "Episode",
+    "PolabEnv",
+    "heuristic_episodes",
+    "ids",
+    "register",
+    "spec",
+]
 
 NAMESPACE = "polab"
 """The Gymnasium namespace of polab's ids: ``polab/<ID>``."""
@@ -53,6 +62,30 @@ def spec(env_id: str) -> EnvSpec:
     """
     parsed: EnvSpec = json.loads(_native.spec_json(env_id))
     return parsed
+
+
+class Episode(NamedTuple):
+    """The totals of one episode."""
+
+    ret: float
+    cost: float
+    length: int
+
+
+def heuristic_episodes(
+    env_id: str,
+    episodes: int = 1,
+    seed: int = 0,
+    **params: Any,  # noqa: ANN401 (a parameter is any JSON value)
+) -> list[Episode]:
+    """Runs the heuristic controller of ``env_id`` in Rust, as ``polab envs rollout`` does.
+
+    The first episode is reset with ``seed``, the others continue its stream; ``params``
+    override the spec as for gymnasium.make. The same episodes as stepping
+    ``PolabEnv.heuristic_action()`` from Python, without the GIL and Python per step.
+    """
+    totals = _native.heuristic_episodes(env_id, episodes, seed, params_json(env_id, params))
+    return [Episode(*episode) for episode in totals]
 
 
 def register() -> None:

@@ -22,6 +22,14 @@ def _to_json(value: object) -> object:
     raise TypeError(f"{type(value).__name__} is not a JSON value")
 
 
+def params_json(env_id: str, params: dict[str, Any]) -> str:
+    """The overrides of ``env_id``'s spec as the JSON object the native module reads."""
+    try:
+        return json.dumps(params, default=_to_json)
+    except TypeError as error:
+        raise ValueError(f"parameters of `{env_id}` must be JSON values: {error}") from error
+
+
 class PolabEnv(gymnasium.Env[Observation, Action]):
     """A polab environment as a Gymnasium environment.
 
@@ -58,11 +66,7 @@ class PolabEnv(gymnasium.Env[Observation, Action]):
             raise ValueError(f'window must be an int or "seq_length", got {window!r}')
         if frames is not None and frames < 1:
             raise ValueError("window must be at least 1 (1: single frames)")
-        try:
-            params_json = json.dumps(params, default=_to_json)
-        except TypeError as error:
-            raise ValueError(f"parameters of `{env_id}` must be JSON values: {error}") from error
-        self._native = _native.Env(env_id, params_json, frames)
+        self._native = _native.Env(env_id, params_json(env_id, params), frames)
         self.render_mode = render_mode
         low = np.asarray(self._native.frame_low, dtype=np.float32)
         high = np.asarray(self._native.frame_high, dtype=np.float32)

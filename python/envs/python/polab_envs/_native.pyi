@@ -12,6 +12,11 @@ def ids() -> list[str]:
 def spec_json(id: str) -> str:
     """The spec of the native id `id` as JSON, every parameter of its kind filled in."""
 
+def heuristic_episodes(
+    id: str, episodes: int, seed: int, params_json: str = "{}"
+) -> list[tuple[float, float, int]]:
+    """Return, cost and length of `episodes` episodes of the heuristic, run in Rust."""
+
 class Env:
     """A polab environment; `polab_envs.PolabEnv` is the Gymnasium environment around it."""
 
