@@ -59,6 +59,12 @@ def test_every_native_id_is_a_gymnasium_environment_in_the_polab_namespace() -> 
     assert not {"HalfCheetahCost-v0", "POHalfCheetah-v0"} & set(IDS)
 
 
+def test_no_parameter_of_an_id_is_shadowed_by_an_argument_of_the_environment() -> None:
+    reserved = {"env_id", "window", "render_mode", "max_episode_steps"}
+    for env_id in IDS:
+        assert not reserved & set(polab_envs.spec(env_id)["params"]), env_id
+
+
 def test_the_module_prefix_of_gymnasium_make_finds_the_ids() -> None:
     env = gymnasium.make("polab_envs:polab/POCanon16-v0")
     assert isinstance(env.unwrapped, PolabEnv)
