@@ -33,6 +33,11 @@ fn to_py(error: EnvError) -> PyErr {
     }
 }
 
+/// What asking an environment without a heuristic controller for one raises.
+fn no_heuristic(id: &str) -> PyErr {
+    PyNotImplementedError::new_err(format!("`{id}` has no heuristic controller"))
+}
+
 /// Whether `spec` is simulated in this process. The bridged ids (kind `gym`) are Gymnasium
 /// environments already: from Python they are made with Gymnasium, not through the bridge's
 /// second interpreter.
@@ -99,9 +104,7 @@ fn heuristic_episodes(
 ) -> PyResult<Vec<(f64, f64, usize)>> {
     let spec = overridden_spec(id, params_json)?;
     let mut env = registry().build(&spec).map_err(to_py)?;
-    let mut heuristic = env.heuristic().ok_or_else(|| {
-        PyNotImplementedError::new_err(format!("`{id}` has no heuristic controller"))
-    })?;
+    let mut heuristic = env.heuristic().ok_or_else(|| no_heuristic(id))?;
     let run = py.detach(|| {
         rollout::run_episodes(
             env.as_mut(),
@@ -301,10 +304,7 @@ impl NativeEnv {
         let mut guard = self.state()?;
         let state = &mut *guard;
         let Some(heuristic) = &mut state.heuristic else {
-            return Err(PyNotImplementedError::new_err(format!(
-                "`{}` has no heuristic controller",
-                self.id
-            )));
+            return Err(no_heuristic(&self.id));
         };
         state.action.resize(self.action_dim, 0.0);
         heuristic.act(&state.window, &mut state.action);
