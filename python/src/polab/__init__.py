@@ -1,0 +1,55 @@
+"""polab from Python: a client of polab's server and a Gymnasium wrapper that logs runs to it.
+
+client = polab.Client("http://127.0.0.1:8080", token)
+with polab.run(name="sac", config={"lr": 3e-4}, server=..., token=...) as run:
+    env = polab.wrap(gymnasium.make("Pendulum-v1"), run)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from .client import Client, Filters
+from .errors import (
+    BadRequest,
+    Fenced,
+    Forbidden,
+    NotFound,
+    PolabError,
+    ServerError,
+    Unauthorized,
+    Unreachable,
+)
+from .tracking import Run, Terminated, config, run
+
+if TYPE_CHECKING:
+    import gymnasium
+
+    from .wrapper import ActT, Cost, Logged, ObsT
+
+
+def wrap(env: gymnasium.Env[ObsT, ActT], run: Run, cost: Cost | None = None) -> Logged[ObsT, ActT]:
+    """``env`` with its episodes recorded into ``run`` (see :func:`polab.wrapper.wrap`); the
+    only part of polab that needs Gymnasium."""
+    from .wrapper import wrap
+
+    return wrap(env, run, cost)
+
+
+__all__ = [
+    "BadRequest",
+    "Client",
+    "Fenced",
+    "Filters",
+    "Forbidden",
+    "NotFound",
+    "PolabError",
+    "Run",
+    "ServerError",
+    "Terminated",
+    "Unauthorized",
+    "Unreachable",
+    "config",
+    "run",
+    "wrap",
+]

@@ -1,0 +1,376 @@
+"""A client of polab's server: experiments, executions, their series and the results service."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, TypedDict, cast
+
+import httpx
+
+from .errors import PolabError, Unreachable, for_status
+from .types import (
+    ExecutionDetail,
+    ExecutionState,
+    Experiment,
+    GroupSeries,
+    Job,
+    NewRun,
+    Outcome,
+    Page,
+    Point,
+    RunEvent,
+    Series,
+    SummaryTable,
+)
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
+
+if TYPE_CHECKING:
+    import pandas as pd
+    from typing_extensions import Unpack
+
+Query = list[tuple[str, str | int | float | bool | None]]
+XAxis = Literal["step", "index", "wall_time", "episode"]
+
+
+class Filters(TypedDict, total=False):
+    """The filters, sort and page of every read over executions (``GET /api/executions``).
+
+    ``params`` filters by hyperparameter: ``{"agent.cost_limit": 20}`` is
+    ``param.agent.cost_limit=20``; each value is sent as JSON.
+    """
+
+    id: int
+    experiment: int
+    env: str
+    encoder: str
+    state: ExecutionState
+    tag: str
+    params: Mapping[str, Any]
+    sort: str
+    limit: int
+    offset: int
+
+
+def _value(value: Any) -> str:
+    """A query value: strings as they are, booleans and numbers as JSON."""
+    return value if isinstance(value, str) else json.dumps(value)
+
+
+def _filter_query(filters: Filters) -> Query:
+    query: Query = []
+    for key, value in filters.items():
+        if key == "params":
+            params = cast(Mapping[str, Any], value)
+            query += [(f"param.{path}", json.dumps(v)) for path, v in params.items()]
+        else:
+            query.append((key, _value(value)))
+    return query
+
+
+def _group_by(paths: Sequence[str] | None) -> Query:
+    # An empty list is one group of all; None lets the server collapse only the seeds.
+    return [] if paths is None else [("group_by", ",".join(paths))]
+
+
+class Client:
+    """A client of a polab server.
+
+    ``server`` is its address (``http://127.0.0.1:8080``); ``token`` an API token, needed to
+    submit and cancel (a submitter's) and to read where the server protects reads. Methods
+    return the server's JSON as typed dictionaries; the ``*_frame`` methods return pandas
+    DataFrames (``pip install 'polab[pandas]'``). Every failure raises a
+    :class:`~polab.PolabError` with the HTTP status and the server's message.
+    """
+
+    def __init__(self, server: str, token: str | None = None, *, timeout: float = 30.0) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.server = server.rstrip("/")
+        self._http = httpx.Client(base_url=self.server, headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        """Closes the connections."""
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def _request(
+        self, method: str, path: str, *, query: Query | None = None, body: Any = None
+    ) -> httpx.Response:
+        try:
+            answer = self._http.request(method, path, params=query, json=body)
+        except httpx.TransportError as e:
+            raise Unreachable(f"{self.server}: {e}") from e
+        if answer.is_error:
+            try:
+                message = str(answer.json()["error"])
+            except (ValueError, KeyError, TypeError):
+                message = answer.text or answer.reason_phrase
+            raise for_status(answer.status_code, message)
+        return answer
+
+    def _json(self, method: str, path: str, *, query: Query | None = None, body: Any = None) -> Any:
+        return self._request(method, path, query=query, body=body).json()
+
+    # Experiments.
+
+    def health(self) -> dict[str, str]:
+        """The server's status, version and store."""
+        return cast(dict[str, str], self._json("GET", "/api/health"))
+
+    def submit(self, experiment: Mapping[str, Any] | str | os.PathLike[str]) -> Experiment:
+        """Submits an experiment: a dict, or the path of a TOML file as ``polab submit`` takes.
+
+        The grid and seeds expand into queued jobs; nothing is stored unless every
+        configuration is valid.
+        """
+        if isinstance(experiment, Mapping):
+            spec = dict(experiment)
+        else:
+            with Path(experiment).open("rb") as f:
+                spec = tomllib.load(f)
+        return cast(Experiment, self._json("POST", "/api/experiments", body=spec))
+
+    def experiments(self) -> list[Experiment]:
+        """Every experiment with its job counts."""
+        return cast(list[Experiment], self._json("GET", "/api/experiments"))
+
+    def experiment(self, experiment_id: int) -> Experiment:
+        """One experiment with its job counts."""
+        return cast(Experiment, self._json("GET", f"/api/experiments/{experiment_id}"))
+
+    def jobs(self, experiment_id: int) -> list[Job]:
+        """The jobs of an experiment."""
+        return cast(list[Job], self._json("GET", f"/api/experiments/{experiment_id}/jobs"))
+
+    def cancel(self, experiment_id: int) -> Experiment:
+        """Cancels an experiment: queued jobs at once, running ones at their next heartbeat."""
+        path = f"/api/experiments/{experiment_id}/cancel"
+        return cast(Experiment, self._json("POST", path))
+
+    # Executions.
+
+    def executions(self, **filters: Unpack[Filters]) -> Page:
+        """A page of executions, filtered, sorted (``sort="-id"`` by default) and paged."""
+        query = _filter_query(filters)
+        return cast(Page, self._json("GET", "/api/executions", query=query))
+
+    def executions_frame(self, **filters: Unpack[Filters]) -> pd.DataFrame:
+        """:meth:`executions`' page as a DataFrame, one row per execution."""
+        import pandas as pd
+
+        return pd.DataFrame(self.executions(**filters)["items"])
+
+    def execution(self, execution_id: int) -> ExecutionDetail:
+        """One execution with its resolved configuration and its series' names and lengths."""
+        return cast(ExecutionDetail, self._json("GET", f"/api/executions/{execution_id}"))
+
+    def series(self, execution_id: int, name: str) -> Series:
+        """One metric series of an execution, in full (empty if it has none by that name)."""
+        path = f"/api/executions/{execution_id}/series"
+        return cast(Series, self._json("GET", path, query=[("name", name)]))
+
+    def series_frame(self, execution_id: int, name: str) -> pd.DataFrame:
+        """:meth:`series` as a DataFrame with columns idx, step, wall_time and value."""
+        import pandas as pd
+
+        series = self.series(execution_id, name)
+        return pd.DataFrame({k: v for k, v in series.items() if k != "name"})
+
+    def events(self, execution_id: int) -> list[RunEvent]:
+        """The run events of an execution, with the batch each came in."""
+        return cast(list[RunEvent], self._json("GET", f"/api/executions/{execution_id}/events"))
+
+    # Results over the filtered executions.
+
+    def metrics(self, **filters: Unpack[Filters]) -> list[str]:
+        """The metric names that the filtered executions hold."""
+        return cast(list[str], self._json("GET", "/api/metrics", query=_filter_query(filters)))
+
+    def vocabulary(self) -> dict[str, Any]:
+        """The API's words: job and execution states, sort keys, the metrics polab records."""
+        return cast(dict[str, Any], self._json("GET", "/api/vocabulary"))
+
+    def aggregate(
+        self,
+        metric: str,
+        *,
+        x: XAxis | None = None,
+        group_by: Sequence[str] | None = None,
+        buckets: int | None = None,
+        **filters: Unpack[Filters],
+    ) -> list[GroupSeries]:
+        """A metric over the filtered executions per group of settings and per x: mean,
+        sample std, min, max and count.
+
+        ``group_by`` names setting paths; ``[]`` is one group of all; ``None`` groups by every
+        varying setting but the seed. ``buckets`` downsamples x.
+        """
+        query = _aggregation_query(metric, x, group_by, buckets) + _filter_query(filters)
+        return cast(list[GroupSeries], self._json("GET", "/api/aggregate", query=query))
+
+    def aggregate_frame(
+        self,
+        metric: str,
+        *,
+        x: XAxis | None = None,
+        group_by: Sequence[str] | None = None,
+        buckets: int | None = None,
+        **filters: Unpack[Filters],
+    ) -> pd.DataFrame:
+        """:meth:`aggregate` as one long DataFrame: the group's settings as columns, then
+        executions, x, mean, std, min, max and count."""
+        import pandas as pd
+
+        groups = self.aggregate(metric, x=x, group_by=group_by, buckets=buckets, **filters)
+        frames = [
+            pd.DataFrame(
+                {
+                    **group["key"],
+                    **{k: v for k, v in group.items() if k != "key"},
+                }
+            )
+            for group in groups
+        ]
+        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+    def chart(
+        self,
+        metric: str,
+        *,
+        format: Literal["svg", "tex", "csv"] = "svg",
+        band: Literal["std", "minmax", "none"] | None = None,
+        smooth: float | None = None,
+        log_x: bool = False,
+        log_y: bool = False,
+        title: str | None = None,
+        x: XAxis | None = None,
+        group_by: Sequence[str] | None = None,
+        buckets: int | None = None,
+        **filters: Unpack[Filters],
+    ) -> bytes:
+        """A chart of a metric over the filtered executions: SVG, a standalone pgfplots figure
+        (``tex``) or its data as CSV, one line per group with its band."""
+        style: dict[str, Any] = {"band": band, "smooth": smooth, "title": title}
+        query: Query = [("format", format)]
+        query += [(k, _value(v)) for k, v in style.items() if v is not None]
+        query += [(k, "true") for k, on in (("log_x", log_x), ("log_y", log_y)) if on]
+        query += _aggregation_query(metric, x, group_by, buckets) + _filter_query(filters)
+        return self._request("GET", "/api/chart", query=query).content
+
+    def table(
+        self,
+        *,
+        group_by: Sequence[str] | None = None,
+        baseline: Mapping[str, Any] | None = None,
+        **filters: Unpack[Filters],
+    ) -> SummaryTable:
+        """The summary table of the filtered executions: final figures per group, seeds
+        collapsed, relative to the ``baseline`` group (its settings, ``{"agent.encoder.kind":
+        "mlp"}``) where one is named."""
+        query = _table_query(group_by, baseline, filters)
+        return cast(SummaryTable, self._json("GET", "/api/table", query=query))
+
+    def table_frame(
+        self,
+        *,
+        group_by: Sequence[str] | None = None,
+        baseline: Mapping[str, Any] | None = None,
+        **filters: Unpack[Filters],
+    ) -> pd.DataFrame:
+        """:meth:`table` as a DataFrame: one row per group, its settings, ``executions``, and
+        per column key ``KEY`` (the mean), ``KEY_std``, ``KEY_n`` and ``KEY_relative``."""
+        import pandas as pd
+
+        table = self.table(group_by=group_by, baseline=baseline, **filters)
+        rows = []
+        for row in table["rows"]:
+            flat: dict[str, Any] = {**row["key"], "executions": row["executions"]}
+            for column, cell in zip(table["columns"], row["cells"], strict=True):
+                key = column["key"]
+                flat[key] = cell["mean"]
+                flat[f"{key}_std"] = cell["std"]
+                flat[f"{key}_n"] = cell["n"]
+                flat[f"{key}_relative"] = cell["relative"]
+            rows.append(flat)
+        return pd.DataFrame(rows)
+
+    def table_text(
+        self,
+        format: Literal["tex", "csv"],
+        *,
+        group_by: Sequence[str] | None = None,
+        baseline: Mapping[str, Any] | None = None,
+        **filters: Unpack[Filters],
+    ) -> str:
+        """The summary table as a standalone booktabs LaTeX table (``tex``) or CSV."""
+        query = [("format", format), *_table_query(group_by, baseline, filters)]
+        return self._request("GET", "/api/table", query=query).text
+
+    # A run's side: what polab.run() calls.
+
+    def create_run(
+        self,
+        name: str,
+        *,
+        tags: Sequence[str] = (),
+        config: Mapping[str, Any] | None = None,
+        seed: int = 0,
+    ) -> NewRun:
+        """Starts a run outside the queue (``POST /api/runs``, a submitter's token): an
+        experiment of one running job, leased to the caller, with its attempt token."""
+        body = {"name": name, "tags": list(tags), "config": dict(config or {}), "seed": seed}
+        return cast(NewRun, self._json("POST", "/api/runs", body=body))
+
+    def heartbeat(self, job_id: int, attempt: int) -> bool:
+        """Renews an attempt's lease; true when the job was cancelled. Raises
+        :class:`~polab.errors.Fenced` once the attempt lost its lease."""
+        answer = self._json("POST", f"/api/jobs/{job_id}/heartbeat", body={"attempt": attempt})
+        return bool(answer["cancel"])
+
+    def upload(
+        self,
+        job_id: int,
+        attempt: int,
+        seq: int,
+        points: Sequence[Point],
+        events: Sequence[Any] = (),
+    ) -> bool:
+        """Uploads batch ``seq`` of an attempt; false when that batch was stored before."""
+        body = {"attempt": attempt, "seq": seq, "points": list(points), "events": list(events)}
+        return bool(self._json("POST", f"/api/jobs/{job_id}/batches", body=body)["stored"])
+
+    def finish(self, job_id: int, attempt: int, outcome: Outcome, error: str | None = None) -> Job:
+        """Ends an attempt as succeeded, failed (with its error) or cancelled."""
+        body = {"attempt": attempt, "outcome": outcome, "error": error}
+        return cast(Job, self._json("POST", f"/api/jobs/{job_id}/finish", body=body))
+
+
+def _aggregation_query(
+    metric: str, x: XAxis | None, group_by: Sequence[str] | None, buckets: int | None
+) -> Query:
+    query = [("metric", metric), *_group_by(group_by)]
+    query += [(k, str(v)) for k, v in (("x", x), ("buckets", buckets)) if v is not None]
+    return query
+
+
+def _table_query(
+    group_by: Sequence[str] | None, baseline: Mapping[str, Any] | None, filters: Filters
+) -> Query:
+    query = _group_by(group_by)
+    query += [(f"baseline.{path}", json.dumps(v)) for path, v in (baseline or {}).items()]
+    return query + _filter_query(filters)
+
+
+__all__ = ["Client", "Filters", "PolabError"]
