@@ -9,9 +9,9 @@ from typing import Any
 import httpx
 import pandas as pd
 import pytest
-from conftest import Server
 
 import polab
+from tests.conftest import Server, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 SPEC: dict[str, Any] = {
@@ -45,8 +45,15 @@ def record(server: Server) -> list[int]:
                 points.append(
                     {"name": name, "idx": epoch, "step": step, "wall_time": 1.0, "value": value}
                 )
-        points.append({"name": "final/test/return", "idx": 0, "step": 2000, "wall_time": 2.0,
-                       "value": base + 2})
+        points.append(
+            {
+                "name": "final/test/return",
+                "idx": 0,
+                "step": 2000,
+                "wall_time": 2.0,
+                "value": base + 2,
+            }
+        )
         assert worker.upload(job, attempt, 0, points, [{"event": "started"}])
         assert not worker.upload(job, attempt, 0, points), "a resent batch is stored once"
         ids.append(claim["execution_id"])
@@ -134,12 +141,6 @@ def test_errors_carry_the_status_and_the_servers_message(server, seeded):
     assert isinstance(invalid.value, polab.PolabError)
 
 
-def free_port() -> int:
-    from conftest import free_port as port
-
-    return port()
-
-
 def test_series_and_events_read_back_what_was_uploaded(server, seeded):
     client = polab.Client(server.url)
     execution = seeded["executions"][0]
@@ -181,7 +182,7 @@ def test_the_summary_table_comes_as_json_latex_csv_and_a_frame(server, seeded):
     assert table["group_by"] == ["agent.cost_limit"]
     assert [row["baseline"] for row in table["rows"]].count(True) == 1
     test_return = [c["key"] for c in table["columns"]].index("test/return")
-    means = sorted(row["cells"][test_return]["mean"] for row in table["rows"])
+    means = sorted(row["cells"][test_return]["mean"] or 0.0 for row in table["rows"])
     # The final test return of the seeds 1 and 2: -98 and -198 unconstrained, 50 less at d=20.
     assert means == pytest.approx([-198.0, -148.0])
     latex = client.table_text("tex", experiment=experiment)

@@ -74,12 +74,6 @@ def config(defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
     return _merge(defaults or {}, _job_config() or {})
 
 
-def _mean_std(values: Sequence[float]) -> tuple[float, float]:
-    # The sample standard deviation (n - 1), 0 for one value, as polab's agent reports it.
-    std = statistics.stdev(values) if len(values) > 1 else 0.0
-    return statistics.fmean(values), std
-
-
 def _finite(name: str, value: float) -> float:
     value = float(value)
     if not math.isfinite(value):
@@ -266,8 +260,8 @@ class Run:
 
     def _spread(self, prefix: str, episodes: _Episodes, idx: int, step: int) -> None:
         for key, values in (("return", episodes.returns), ("cost", episodes.costs)):
-            mean, std = _mean_std(values)
-            self._point(f"{prefix}/{key}", idx, step, mean)
+            # The sample standard deviation (n - 1), 0 for one value, as polab's agent has it.
+            std = statistics.stdev(values) if len(values) > 1 else 0.0
             self._point(f"{prefix}/{key}_std", idx, step, std)
 
     def _cut(self) -> _Due:
@@ -312,8 +306,8 @@ class Run:
 
     def close(self, error: BaseException | None = None) -> None:
         """Ends the run: the last epoch, the final figures, its outcome (succeeded; failed with
-        ``error``'s text; cancelled after Ctrl-C or a cancel), and waits a little for the
-        uploads (``close_timeout`` seconds while the server answers)."""
+        ``error``'s text; cancelled after Ctrl-C, SIGTERM in the queue or a cancel), and waits
+        a little for the uploads (``close_timeout`` seconds while the server answers)."""
         with self._lock:
             if self.closed:
                 return
@@ -322,6 +316,7 @@ class Run:
             if self._due is not None or self.steps > self._epoch_start[0] or self._test.returns:
                 self._end_epoch()
             if self._last_test.returns:
+                self._summary("final/test", self._last_test, 0, self.steps)
                 self._spread("final/test", self._last_test, 0, self.steps)
             self._point("final/cumulative/return", 0, self.steps, self.cumulative_return)
             self._point("final/cumulative/cost", 0, self.steps, self.cumulative_cost)
@@ -339,7 +334,8 @@ class Run:
             signal.signal(signal.SIGTERM, self._signal)
 
     def _outcome(self, error: BaseException | None) -> tuple[Outcome, str | None]:
-        if isinstance(error, KeyboardInterrupt) or (error is None and self.cancelled):
+        stopped = isinstance(error, (KeyboardInterrupt, Terminated))
+        if stopped or (error is None and self.cancelled):
             return "cancelled", None
         if error is None or (isinstance(error, SystemExit) and error.code in (0, None)):
             return "succeeded", None
