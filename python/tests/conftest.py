@@ -7,7 +7,7 @@ import os
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,23 +21,13 @@ class Server:
 
     url: str
     binary: Path
-    database: str
     submitter: str
     worker: str
     admin: str
 
-    def token(self, role: str) -> str:
-        """A new token of ``role``, made by ``polab token create``."""
-        out = subprocess.run(
-            [self.binary, "token", "create", "--role", role, "--database-url", self.database],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-        return out.stdout.strip()
-
 
 def binary() -> Path:
+    """The polab binary that POLAB_BIN names; the test fails without one."""
     path = os.environ.get("POLAB_BIN")
     if not path or not Path(path).is_file():
         pytest.fail(
@@ -48,21 +38,41 @@ def binary() -> Path:
     return Path(path)
 
 
+def database(directory: Path) -> str:
+    """The URL of the SQLite store in ``directory``."""
+    return f"sqlite://{directory / 'polab.db'}"
+
+
+def token(directory: Path, role: str) -> str:
+    """A new token of ``role`` in the store in ``directory`` (made if need be), as
+    ``polab token create`` prints it."""
+    out = subprocess.run(
+        [binary(), "token", "create", "--role", role, "--database-url", database(directory)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return out.stdout.strip()
+
+
 def free_port() -> int:
+    """A port nothing listens on (now)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
-def serve(tmp: Path, lease_seconds: float = 60.0) -> Iterator[Server]:
-    """Starts a server and stops it (SIGTERM) afterwards."""
-    polab = binary()
-    database = f"sqlite://{tmp / 'polab.db'}"
-    port = free_port()
+def serve(
+    directory: Path, lease_seconds: float = 60.0, port: int | None = None
+) -> Generator[Server, None, None]:
+    """Serves the store in ``directory`` (on ``port``, a free one when absent) until the
+    generator is closed, then stops the server with SIGTERM."""
+    submitter, worker, admin = (token(directory, r) for r in ("submitter", "worker", "admin"))
+    port = port or free_port()
     url = f"http://127.0.0.1:{port}"
-    args = ["serve", "--database-url", database, "--bind", f"127.0.0.1:{port}"]
+    args = ["serve", "--database-url", database(directory), "--bind", f"127.0.0.1:{port}"]
     args += ["--lease-seconds", str(lease_seconds)]
-    process = subprocess.Popen([polab, *args], env={**os.environ, "RUST_LOG": "warn"})
+    process = subprocess.Popen([binary(), *args], env={**os.environ, "RUST_LOG": "warn"})
     try:
         started = time.monotonic()
         while True:
@@ -74,11 +84,7 @@ def serve(tmp: Path, lease_seconds: float = 60.0) -> Iterator[Server]:
             assert process.poll() is None, f"polab serve exited with {process.returncode}"
             assert time.monotonic() - started < 30, "polab serve never answered"
             time.sleep(0.1)
-        server = Server(url, polab, database, "", "", "")
-        server.submitter = server.token("submitter")
-        server.worker = server.token("worker")
-        server.admin = server.token("admin")
-        yield server
+        yield Server(url, binary(), submitter, worker, admin)
     finally:
         process.terminate()
         process.wait(10)

@@ -188,3 +188,10 @@ def test_config_merges_the_queued_jobs_configuration_into_the_defaults(monkeypat
     monkeypatch.setenv("POLAB_CONFIG", "[1, 2]")
     with pytest.raises(ValueError, match="JSON object"):
         polab.config()
+
+
+def test_a_closed_run_records_nothing_more(tmp_path):
+    run = polab.run("closed", directory=tmp_path / "run")
+    run.close()
+    with pytest.raises(RuntimeError, match="is closed"):
+        run.step(1.0)

@@ -192,16 +192,22 @@ class Run:
         finally:
             self._testing = was
 
+    def _open(self) -> None:
+        if self.closed:
+            raise RuntimeError(f"the run {self.name!r} is closed: it records nothing more")
+
     def step(self, reward: float, cost: float = 0.0) -> None:
         """Counts one environment step (a training step unless :meth:`testing`)."""
         if self._testing:
             return
+        reward, cost = _finite("reward", reward), _finite("cost", cost)
         with self._lock:
+            self._open()
             if self._due is not None:
                 self._end_epoch()
             self.steps += 1
-            self.cumulative_return += float(reward)
-            self.cumulative_cost += float(cost)
+            self.cumulative_return += reward
+            self.cumulative_cost += cost
             if self.steps - self._epoch_start[0] >= self.epoch_steps:
                 self._due = self._cut()
             self._maybe_flush()
@@ -211,6 +217,7 @@ class Run:
         of :meth:`log_episode` since the last one go with it."""
         ret, cost = _finite("return", ret), _finite("cost", cost)
         with self._lock:
+            self._open()
             episodes = self._test if self._testing else self._train
             episodes.returns.append(ret)
             episodes.costs.append(cost)
@@ -237,6 +244,7 @@ class Run:
         ``step`` (indexed by the order of the calls)."""
         value = _finite(name, value)
         with self._lock:
+            self._open()
             idx = self._logged.get(name, 0)
             if step is None and idx > 0:
                 raise ValueError(f"{name} is logged once per run: give a step to log a series")

@@ -88,6 +88,7 @@ class Uploader:
         self.thread.join(max(wait, 0.0) + self.timeout)
 
     def client(self, token: str | None) -> Client:
+        """A client of the run's server with ``token``."""
         return Client(self.start.server, token, timeout=self.timeout)
 
     def retry(self, call: Callable[[], T]) -> T:
@@ -114,6 +115,8 @@ class Uploader:
             return answer
 
     def work(self) -> None:
+        """The thread: the run's start, its batches in order, its end. A batch that cannot
+        be sent stops the uploads; outside the queue the run's lease then runs out."""
         try:
             attempt = self.attempt or self.create()
             with self.client(attempt.token) as client:
