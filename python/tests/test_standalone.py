@@ -142,10 +142,23 @@ def test_a_batch_sent_again_is_stored_once(server):
     assert not attempt.upload(new["job_id"], 1, 0, [point])
     assert client.series(new["execution_id"], "x")["value"] == [1.0]
     attempt.finish(new["job_id"], 1, "succeeded")
-    with pytest.raises(polab.Fenced):
+    with pytest.raises(polab.Unauthorized, match="the attempt has ended"):
         attempt.upload(new["job_id"], 1, 1, [point])
-    with pytest.raises((polab.Unauthorized, polab.Forbidden)):
+    with pytest.raises(polab.Unauthorized):
         attempt.submit({"name": "an attempt token submits nothing"})
+
+
+def test_a_run_whose_lease_ran_out_is_lost_and_may_not_write(server):
+    client = polab.Client(server.url, server.submitter)
+    new = client.create_run("silent")
+    started = time.monotonic()
+    while client.execution(new["execution_id"])["state"] == "running":
+        assert time.monotonic() - started < 5 * LEASE_SECONDS, "the lease never ran out"
+        time.sleep(0.2)
+    assert client.execution(new["execution_id"])["state"] == "lost"
+    assert client.jobs(new["experiment_id"])[0]["state"] == "failed", "a run is never requeued"
+    with pytest.raises(polab.Unauthorized, match="the attempt has ended"):
+        polab.Client(server.url, new["token"]).upload(new["job_id"], 1, 0, [])
 
 
 def test_an_unreachable_server_loses_nothing_and_polab_upload_sends_it_later(server, tmp_path):

@@ -1,0 +1,106 @@
+"""Any Python learner through the queue: ``polab work`` runs an experiment's ``command``, and
+``polab.run()`` inside it finds its job, configuration and seed with no flags."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import polab
+from tests.conftest import Server
+
+TRAIN = """
+import gymnasium, polab
+
+config = polab.config({"steps": 400, "lr": 0.0})
+if config.get("diverge"):
+    raise FloatingPointError(f"the learner diverged at lr={config['lr']}")
+with polab.run("queued", config=config, epoch_steps=200) as run:
+    env = polab.wrap(gymnasium.make("Pendulum-v1"), run, cost=lambda o, r, te, tr, i: float(r < -8))
+    env.reset(seed=run.seed)
+    while run.steps < run.config["steps"]:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            with run.testing():
+                env.reset()
+                for _ in range(200):
+                    env.step(env.action_space.sample())
+            env.reset()
+"""
+
+
+def work(server: Server, directory: Path) -> subprocess.CompletedProcess[str]:
+    """One worker until the queue is empty."""
+    return subprocess.run(
+        [
+            server.binary,
+            "work",
+            "--server",
+            server.url,
+            "--token",
+            server.worker,
+            "--work-dir",
+            directory,
+            "--exit-when-idle",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_a_queued_command_runs_a_python_learner_per_grid_point_and_seed(server, tmp_path):
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN)
+    client = polab.Client(server.url, server.submitter)
+    experiment = client.submit(
+        {
+            "name": "python learner",
+            "tags": ["queued"],
+            "command": [sys.executable, str(script)],
+            "config": {"steps": 400},
+            "grid": {"lr": [0.1, 0.2]},
+            "seeds": [1, 2],
+        }
+    )
+    assert experiment["jobs"]["queued"] == 4
+    done = work(server, tmp_path / "work")
+    assert done.returncode == 0, done.stderr
+    assert client.experiment(experiment["id"])["jobs"]["succeeded"] == 4
+    page = client.executions(experiment=experiment["id"], sort="id")
+    assert sorted((e["params"]["lr"], e["seed"]) for e in page["items"]) == [
+        (0.1, 1),
+        (0.1, 2),
+        (0.2, 1),
+        (0.2, 2),
+    ]
+    for execution in page["items"]:
+        assert client.series(execution["id"], "test/return")["idx"] == [0, 1]
+        assert client.series(execution["id"], "episode/length")["value"] == [200.0, 200.0]
+        assert len(client.series(execution["id"], "final/test/return")["value"]) == 1
+    table = client.table(experiment=experiment["id"])
+    assert table["group_by"] == ["lr"]
+    assert [row["executions"] for row in table["rows"]] == [2, 2]
+    frame = client.aggregate_frame("test/return", experiment=experiment["id"])
+    assert sorted(set(frame["lr"])) == [0.1, 0.2]
+
+
+def test_a_command_that_raises_fails_its_job_with_the_output_tail(server, tmp_path):
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN)
+    client = polab.Client(server.url, server.submitter)
+    experiment = client.submit(
+        {
+            "name": "diverging learner",
+            "command": [sys.executable, str(script)],
+            "config": {"diverge": True, "lr": 3.0},
+            "max_attempts": 1,
+        }
+    )
+    done = work(server, tmp_path / "work")
+    assert done.returncode == 0, done.stderr
+    [job] = client.jobs(experiment["id"])
+    assert job["state"] == "failed"
+    assert job["error"] is not None
+    assert "FloatingPointError: the learner diverged at lr=3.0" in job["error"]
