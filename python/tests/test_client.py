@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -226,3 +228,20 @@ def test_the_executions_frame_has_a_row_per_execution(server, seeded):
     frame = client.executions_frame(experiment=seeded["experiment"]["id"], sort="id")
     assert frame["id"].tolist() == sorted(seeded["executions"])
     assert set(frame["state"]) == {"succeeded"}
+
+
+def test_the_client_reads_without_pandas_and_says_what_frames_need(server, seeded):
+    script = f"""
+import sys
+sys.modules["pandas"] = None
+import polab
+client = polab.Client({server.url!r})
+print(client.executions(experiment={seeded["experiment"]["id"]})["total"])
+try:
+    client.series_frame({seeded["executions"][0]}, "test/return")
+except ImportError as e:
+    print(e)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == ["4", "DataFrames need pandas: pip install 'polab[pandas]'"]

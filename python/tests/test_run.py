@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -195,3 +197,22 @@ def test_a_closed_run_records_nothing_more(tmp_path):
     run.close()
     with pytest.raises(RuntimeError, match="is closed"):
         run.step(1.0)
+
+
+def test_the_run_works_without_gymnasium(tmp_path):
+    script = f"""
+import sys
+sys.modules["gymnasium"] = None
+import polab
+with polab.run("bare", directory={str(tmp_path / "run")!r}) as run:
+    run.step(1.0)
+try:
+    polab.wrap(object(), run)
+except ImportError as e:
+    print(e)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "polab.wrap needs Gymnasium: pip install 'polab[gymnasium]'",
+    ]

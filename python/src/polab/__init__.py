@@ -31,7 +31,12 @@ if TYPE_CHECKING:
 def wrap(env: gymnasium.Env[ObsT, ActT], run: Run, cost: Cost | None = None) -> Logged[ObsT, ActT]:
     """``env`` with its episodes recorded into ``run`` (see :func:`polab.wrapper.wrap`); the
     only part of polab that needs Gymnasium."""
-    from .wrapper import wrap
+    try:
+        from .wrapper import wrap
+    except ModuleNotFoundError as e:
+        if e.name != "gymnasium":
+            raise
+        raise ImportError("polab.wrap needs Gymnasium: pip install 'polab[gymnasium]'") from e
 
     return wrap(env, run, cost)
 

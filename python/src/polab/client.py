@@ -75,6 +75,15 @@ def _filter_query(filters: Filters) -> Query:
     return query
 
 
+def _frame(data: Any) -> pd.DataFrame:
+    """A DataFrame of ``data``: pandas is needed by the ``*_frame`` methods alone."""
+    try:
+        import pandas as pd
+    except ImportError as e:
+        raise ImportError("DataFrames need pandas: pip install 'polab[pandas]'") from e
+    return pd.DataFrame(data)
+
+
 def _group_by(paths: Sequence[str] | None) -> Query:
     # An empty list is one group of all; None lets the server collapse only the seeds.
     return [] if paths is None else [("group_by", ",".join(paths))]
@@ -168,9 +177,7 @@ class Client:
 
     def executions_frame(self, **filters: Unpack[Filters]) -> pd.DataFrame:
         """:meth:`executions`' page as a DataFrame, one row per execution."""
-        import pandas as pd
-
-        return pd.DataFrame(self.executions(**filters)["items"])
+        return _frame(self.executions(**filters)["items"])
 
     def execution(self, execution_id: int) -> ExecutionDetail:
         """One execution with its resolved configuration and its series' names and lengths."""
@@ -183,10 +190,8 @@ class Client:
 
     def series_frame(self, execution_id: int, name: str) -> pd.DataFrame:
         """:meth:`series` as a DataFrame with columns idx, step, wall_time and value."""
-        import pandas as pd
-
         series = self.series(execution_id, name)
-        return pd.DataFrame({k: v for k, v in series.items() if k != "name"})
+        return _frame({k: v for k, v in series.items() if k != "name"})
 
     def events(self, execution_id: int) -> list[RunEvent]:
         """The run events of an execution, with the batch each came in."""
@@ -231,19 +236,17 @@ class Client:
     ) -> pd.DataFrame:
         """:meth:`aggregate` as one long DataFrame: the group's settings as columns, then
         executions, x, mean, std, min, max and count."""
-        import pandas as pd
-
         groups = self.aggregate(metric, x=x, group_by=group_by, buckets=buckets, **filters)
-        frames = [
-            pd.DataFrame(
-                {
-                    **group["key"],
-                    **{k: v for k, v in group.items() if k != "key"},
-                }
-            )
-            for group in groups
-        ]
-        return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+        columns = ("x", "mean", "std", "min", "max", "count")
+        return _frame(
+            [
+                {**g["key"], "executions": g["executions"], **dict(zip(columns, row, strict=True))}
+                for g in groups
+                for row in zip(
+                    g["x"], g["mean"], g["std"], g["min"], g["max"], g["count"], strict=True
+                )
+            ]
+        )
 
     def chart(
         self,
@@ -291,8 +294,6 @@ class Client:
     ) -> pd.DataFrame:
         """:meth:`table` as a DataFrame: one row per group, its settings, ``executions``, and
         per column key ``KEY`` (the mean), ``KEY_std``, ``KEY_n`` and ``KEY_relative``."""
-        import pandas as pd
-
         table = self.table(group_by=group_by, baseline=baseline, **filters)
         rows = []
         for row in table["rows"]:
@@ -304,7 +305,7 @@ class Client:
                 flat[f"{key}_n"] = cell["n"]
                 flat[f"{key}_relative"] = cell["relative"]
             rows.append(flat)
-        return pd.DataFrame(rows)
+        return _frame(rows)
 
     def table_text(
         self,
