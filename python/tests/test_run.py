@@ -112,13 +112,15 @@ def test_a_block_that_raises_ends_the_run_failed_with_its_message(tmp_path):
     assert end == {"outcome": "failed", "error": "RuntimeError: the learner diverged"}
 
 
-def test_values_that_are_not_finite_are_refused_where_they_are_logged(tmp_path):
+def test_values_that_cannot_be_stored_are_refused_where_they_are_logged(tmp_path):
     run = polab.run("nan", directory=tmp_path / "run")
     with pytest.raises(ValueError, match="not a finite number"):
         run.log("loss", float("nan"))
     run.log("once", 1.0)
     with pytest.raises(ValueError, match="logged once per run"):
         run.log("once", 2.0)
+    with pytest.raises(ValueError, match="the wrapper's own"):
+        run.log_episode("return", 2.0)
     run.close()
     run.close()
     assert json.loads((tmp_path / "run" / "end.json").read_text())["outcome"] == "succeeded"

@@ -3,13 +3,16 @@ streams its batches, keeps its lease, and finishes; a server that is down loses 
 
 from __future__ import annotations
 
+import http.server
 import json
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
+import httpx
 import pytest
 
 import polab
@@ -215,3 +218,62 @@ def test_a_server_that_comes_up_late_gets_the_whole_run(tmp_path):
         assert client.series(run.execution_id, "cumulative/return")["value"] == [2.0]
     finally:
         servers.close()
+
+
+class LosesFirstAnswer(http.server.BaseHTTPRequestHandler):
+    """Passes requests on to the server, but drops the answer to the first batch: the
+    connection closes as if the network failed after the server stored it."""
+
+    upstream: ClassVar[str] = ""
+    sent: ClassVar[list[int]] = []
+
+    def do_GET(self) -> None:
+        self.forward()
+
+    def do_POST(self) -> None:
+        self.forward()
+
+    def forward(self) -> None:
+        body = self.rfile.read(int(self.headers.get("Content-Length", 0)))
+        headers = {
+            k: v for k, v in self.headers.items() if k.lower() in ("authorization", "content-type")
+        }
+        answer = httpx.request(
+            self.command, self.upstream + self.path, content=body, headers=headers
+        )
+        if self.path.endswith("/batches"):
+            self.sent.append(json.loads(body)["seq"])
+            if self.sent == [0]:
+                self.close_connection = True
+                return
+        self.send_response(answer.status_code)
+        self.send_header("Content-Type", answer.headers.get("content-type", "application/json"))
+        self.send_header("Content-Length", str(len(answer.content)))
+        self.end_headers()
+        self.wfile.write(answer.content)
+
+    def log_message(self, format: str, *args: Any) -> None:
+        pass
+
+
+def test_a_batch_whose_answer_was_lost_is_sent_again_and_stored_once(server, tmp_path):
+    LosesFirstAnswer.upstream = server.url
+    proxy = http.server.ThreadingHTTPServer(("127.0.0.1", 0), LosesFirstAnswer)
+    threading.Thread(target=proxy.serve_forever, daemon=True).start()
+    try:
+        with polab.run(
+            "resent",
+            server=f"http://127.0.0.1:{proxy.server_port}",
+            token=server.submitter,
+            epoch_steps=200,
+            directory=tmp_path / "run",
+        ) as run:
+            train(run, 400, test_episodes=1)
+    finally:
+        proxy.shutdown()
+    assert LosesFirstAnswer.sent[:2] == [0, 0], "the batch went again"
+    assert run.execution_id is not None
+    client = polab.Client(server.url)
+    assert client.execution(run.execution_id)["state"] == "succeeded"
+    assert client.series(run.execution_id, "episode/length")["idx"] == [200, 400]
+    assert [e["body"]["event"] for e in client.events(run.execution_id)] == ["started", "finished"]

@@ -236,6 +236,8 @@ class Run:
     def log_episode(self, key: str, value: float) -> None:
         """A custom value of the episode under way: stored as ``episode/KEY`` per training
         episode, and per epoch as the mean ``train/KEY`` and ``test/KEY``."""
+        if key in ("return", "cost", "length"):
+            raise ValueError(f"episode/{key} is the wrapper's own: name the value otherwise")
         with self._lock:
             self._pending[self._testing][key] = _finite(key, value)
 

@@ -59,7 +59,7 @@ class Uploader:
     :class:`NewRun` (the run creates its job, heartbeats and finishes it itself).
     """
 
-    def __init__(self, start: Attempt | NewRun, spool: Spool, *, timeout: float = 10.0) -> None:
+    def __init__(self, start: Attempt | NewRun, spool: Spool, *, timeout: float = 5.0) -> None:
         self.start = start
         self.spool = spool
         self.timeout = timeout
@@ -68,7 +68,8 @@ class Uploader:
         self.pending: queue.Queue[dict[str, Any] | None] = queue.Queue()
         self.closing = threading.Event()
         self.deadline = float("inf")
-        self.healthy = True
+        # Failures since the server last answered: once the run closes, the second ends it.
+        self.failures = 0
         self.done = threading.Event()
         self.outcome: tuple[Outcome, str | None] | None = None
         self.thread = threading.Thread(target=self.work, name="polab-upload", daemon=True)
@@ -79,12 +80,13 @@ class Uploader:
         self.pending.put(batch)
 
     def close(self, outcome: Outcome, error: str | None, wait: float) -> None:
-        """Sends what is queued, then (outside the queue) the outcome. Waits up to ``wait``
-        seconds while the server answers; a server already failing gets one more try."""
+        """Sends what is queued, then (outside the queue) the outcome, for up to ``wait``
+        seconds while the server answers: two failures in a row end it."""
         self.outcome = (outcome, error)
-        self.deadline = time.monotonic() + (wait if self.healthy else 0.0)
+        self.deadline = time.monotonic() + max(wait, 0.0)
         self.closing.set()
         self.pending.put(None)
+        # A call under way may take its whole timeout.
         self.thread.join(max(wait, 0.0) + self.timeout)
 
     def client(self, token: str | None) -> Client:
@@ -98,8 +100,9 @@ class Uploader:
             try:
                 answer = call()
             except (Unreachable, ServerError) as e:
-                self.healthy = False
-                if self.closing.is_set() and time.monotonic() >= self.deadline:
+                self.failures += 1
+                late = self.failures > 1 or time.monotonic() >= self.deadline
+                if self.closing.is_set() and late:
                     raise GaveUp(str(e)) from e
                 log.debug("polab: %s; retrying in %.1f s", e, delay)
                 if self.closing.is_set():
@@ -111,7 +114,7 @@ class Uploader:
                 continue
             except PolabError as e:
                 raise GaveUp(str(e)) from e
-            self.healthy = True
+            self.failures = 0
             return answer
 
     def work(self) -> None:
