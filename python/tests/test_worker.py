@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import polab
@@ -104,3 +106,52 @@ def test_a_command_that_raises_fails_its_job_with_the_output_tail(server, tmp_pa
     assert job["state"] == "failed"
     assert job["error"] is not None
     assert "FloatingPointError: the learner diverged at lr=3.0" in job["error"]
+
+
+def test_sigterm_to_the_worker_stops_the_script_which_flushes_and_the_job_is_released(
+    server, tmp_path
+):
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN)
+    client = polab.Client(server.url, server.submitter)
+    experiment = client.submit(
+        {
+            "name": "endless learner",
+            "command": [sys.executable, str(script)],
+            "config": {"steps": 10**9},
+        }
+    )
+    worker = subprocess.Popen(
+        [
+            server.binary,
+            "work",
+            "--server",
+            server.url,
+            "--token",
+            server.worker,
+            "--work-dir",
+            tmp_path / "work",
+            "--exit-when-idle",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        started = time.monotonic()
+        while not client.executions(experiment=experiment["id"], params={"steps": 10**9})["total"]:
+            assert time.monotonic() - started < 30, "the worker never claimed the job"
+            time.sleep(0.1)
+        [execution] = client.executions(experiment=experiment["id"])["items"]
+        while not client.series(execution["id"], "cumulative/return")["idx"]:
+            assert time.monotonic() - started < 60, "the script never uploaded an epoch"
+            time.sleep(0.2)
+        worker.send_signal(signal.SIGTERM)
+        worker.wait(60)
+    finally:
+        worker.kill()
+    assert client.execution(execution["id"])["state"] == "released"
+    assert client.jobs(experiment["id"])[0]["state"] == "queued"
+    final = client.series(execution["id"], "final/cumulative/return")
+    assert len(final["value"]) == 1, "the script sent what it held before it exited"
+    client.cancel(experiment["id"])
