@@ -10,10 +10,10 @@ import time
 from pathlib import Path
 
 import polab
-from tests.conftest import Server
+from tests.conftest import Server, serve
 
 TRAIN = """
-import gymnasium, polab
+import time, gymnasium, polab
 
 config = polab.config({"steps": 400, "lr": 0.0})
 if config.get("diverge"):
@@ -29,6 +29,7 @@ with polab.run("queued", config=config, epoch_steps=200) as run:
                 for _ in range(200):
                     env.step(env.action_space.sample())
             env.reset()
+            time.sleep(run.config.get("pause", 0.0))
 """
 
 
@@ -155,3 +156,69 @@ def test_sigterm_to_the_worker_stops_the_script_which_flushes_and_the_job_is_rel
     final = client.series(execution["id"], "final/cumulative/return")
     assert len(final["value"]) == 1, "the script sent what it held before it exited"
     client.cancel(experiment["id"])
+
+
+def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
+    script = tmp_path / "train.py"
+    script.write_text(TRAIN)
+    (tmp_path / "store").mkdir()
+    servers = serve(tmp_path / "store", lease_seconds=2.0)
+    server = next(servers)
+    client = polab.Client(server.url, server.submitter)
+    experiment = client.submit(
+        {
+            "name": "killed worker",
+            "command": [sys.executable, str(script)],
+            "config": {"steps": 4000, "pause": 0.1},
+        }
+    )
+
+    def worker(name: str, *flags: str) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(
+            [
+                server.binary,
+                "work",
+                "--server",
+                server.url,
+                "--token",
+                server.worker,
+                "--work-dir",
+                tmp_path / name,
+                "--name",
+                name,
+                *flags,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    first = worker("first")
+    try:
+        started = time.monotonic()
+        while not client.executions(experiment=experiment["id"])["total"]:
+            assert time.monotonic() - started < 30, "the worker never claimed the job"
+            time.sleep(0.1)
+        [killed] = client.executions(experiment=experiment["id"])["items"]
+        while not client.series(killed["id"], "cumulative/return")["idx"]:
+            assert time.monotonic() - started < 60, "the script never uploaded an epoch"
+            time.sleep(0.1)
+        first.kill()
+        while client.jobs(experiment["id"])[0]["state"] != "queued":
+            assert time.monotonic() - started < 60, "the lost lease never requeued the job"
+            time.sleep(0.1)
+        second = worker("second", "--exit-when-idle")
+        assert second.wait(120) == 0
+        page = client.executions(experiment=experiment["id"], sort="attempt")
+        assert [(e["attempt"], e["state"]) for e in page["items"]] == [
+            (1, "lost"),
+            (2, "succeeded"),
+        ]
+        rerun = page["items"][1]["id"]
+        assert client.series(rerun, "cumulative/return")["idx"] == list(range(20))
+        assert client.series(rerun, "episode/length")["value"] == [200.0] * 20
+        assert client.jobs(experiment["id"])[0]["state"] == "succeeded"
+    finally:
+        # The first worker's script, orphaned (in a process group of its own), is a short run
+        # that ends by itself.
+        first.kill()
+        servers.close()
