@@ -34,10 +34,24 @@ def main() -> None:
     work = tempfile.mkdtemp(prefix="mlflow-bench-")
     port = free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-         "--backend-store-uri", f"sqlite:///{work}/mlflow.db",
-         "--default-artifact-root", f"{work}/artifacts", "--workers", "2"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--backend-store-uri",
+            f"sqlite:///{work}/mlflow.db",
+            "--default-artifact-root",
+            f"{work}/artifacts",
+            "--workers",
+            "2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         client = MlflowClient(tracking_uri=f"http://127.0.0.1:{port}")
@@ -51,8 +65,10 @@ def main() -> None:
 
         def upload(run_id: str) -> None:
             for start in range(0, args.points, args.batch):
-                metrics = [Metric("bench/value", float(i), int(time.time() * 1000), i)
-                           for i in range(start, min(start + args.batch, args.points))]
+                metrics = [
+                    Metric("bench/value", float(i), int(time.time() * 1000), i)
+                    for i in range(start, min(start + args.batch, args.points))
+                ]
                 client.log_batch(run_id, metrics=metrics)
 
         started = time.perf_counter()
@@ -63,13 +79,17 @@ def main() -> None:
             t.join()
         seconds = time.perf_counter() - started
         total = args.points * args.workers
-        print(f"mlflow: {total} points from {args.workers} workers in batches of {args.batch}: "
-              f"{seconds:.2f} s, {total / seconds:.0f} points/s")
+        print(
+            f"mlflow: {total} points from {args.workers} workers in batches of {args.batch}: "
+            f"{seconds:.2f} s, {total / seconds:.0f} points/s"
+        )
         started = time.perf_counter()
         history = client.get_metric_history(runs[0], "bench/value")
         assert len(history) == args.points, len(history)
-        print(f"mlflow: the full series of {args.points} points read back in "
-              f"{(time.perf_counter() - started) * 1e3:.1f} ms")
+        print(
+            f"mlflow: the full series of {args.points} points read back in "
+            f"{(time.perf_counter() - started) * 1e3:.1f} ms"
+        )
     finally:
         server.terminate()
         server.wait()

@@ -17,9 +17,8 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-from numpy.typing import NDArray
-
 import polab_envs
+from numpy.typing import NDArray
 
 # (label, id, gymnasium.make's keyword arguments); the first row is the baseline of the ratios.
 CASES: list[tuple[str, str, dict[str, Any]]] = [
@@ -34,9 +33,7 @@ def steps_per_second(env: gymnasium.Env[Any, Any], unit_actions: NDArray[np.floa
     """Steps per second of one run of ``unit_actions`` (in [-1, 1]) scaled to the action space."""
     space = env.action_space
     assert isinstance(space, gymnasium.spaces.Box)
-    actions = (space.low + (unit_actions + 1.0) * 0.5 * (space.high - space.low)).astype(
-        space.dtype
-    )
+    actions = (space.low + (unit_actions + 1.0) * 0.5 * (space.high - space.low)).astype(space.dtype)
     env.reset(seed=0)
     started = time.perf_counter()
     for action in actions:

@@ -26,11 +26,10 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import polab
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 from mlflow_ingest import free_port
-
-import polab
 
 BATCH = 1000
 
@@ -40,7 +39,7 @@ def wait_for(answers: Callable[[], object], what: str) -> None:
         try:
             answers()
             return
-        except Exception:  # noqa: BLE001  (not up yet)
+        except Exception:
             time.sleep(0.1)
     raise SystemExit(f"{what} never answered")
 
@@ -69,24 +68,32 @@ def polab_ways(args: argparse.Namespace, work: Path) -> dict[str, float]:
     db = f"sqlite://{work}/polab.db"
     token = subprocess.run(
         [args.polab, "token", "create", "--role", "submitter", "--database-url", db],
-        check=True, capture_output=True, text=True,
+        check=True,
+        capture_output=True,
+        text=True,
     ).stdout.strip()
     times: dict[str, float] = {}
-    with server([args.polab, "serve"], {"POLAB_DATABASE_URL": db, "POLAB_BIND": f"127.0.0.1:{port}",
-                                        "RUST_LOG": "warn"}):
+    with server(
+        [args.polab, "serve"], {"POLAB_DATABASE_URL": db, "POLAB_BIND": f"127.0.0.1:{port}", "RUST_LOG": "warn"}
+    ):
         client = polab.Client(url, token)
         wait_for(client.health, "polab serve")
 
         started = time.perf_counter()
         executions = []
         for r in range(args.runs):
-            with polab.run(f"wrapper {r}", server=url, token=token, directory=work / f"run-{r}",
-                           close_timeout=600) as run:
+            with polab.run(
+                f"wrapper {r}", server=url, token=token, directory=work / f"run-{r}", close_timeout=600
+            ) as run:
                 for name, step, value in values(args):
                     run.log(name, value, step=step)
             executions.append(run.execution_id)
-        held = sum(len(client.series(e, f"bench/m{m}")["value"])
-                   for e in executions if e is not None for m in range(args.metrics))
+        held = sum(
+            len(client.series(e, f"bench/m{m}")["value"])
+            for e in executions
+            if e is not None
+            for m in range(args.metrics)
+        )
         assert held == args.runs * args.metrics * args.points, held
         times["polab wrapper -> polab serve"] = time.perf_counter() - started
 
@@ -143,14 +150,39 @@ def main() -> None:
     try:
         times = polab_ways(args, work)
         port = free_port()
-        with server([sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
-                     "--backend-store-uri", f"sqlite:///{work}/mlflow.db",
-                     "--default-artifact-root", f"{work}/mlflow-artifacts", "--workers", "2"]):
+        with server(
+            [
+                sys.executable,
+                "-m",
+                "mlflow",
+                "server",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--backend-store-uri",
+                f"sqlite:///{work}/mlflow.db",
+                "--default-artifact-root",
+                f"{work}/mlflow-artifacts",
+                "--workers",
+                "2",
+            ]
+        ):
             times["mlflow client -> mlflow server"] = mlflow_way(f"http://127.0.0.1:{port}", args)
         fml = shutil.which("fml") or str(Path(sys.executable).parent / "fml")
         port = free_port()
-        with server([fml, "server", "--listen-address", f"127.0.0.1:{port}",
-                     "--database-uri", f"sqlite://{work}/fml.db", "--artifact-root", f"{work}/fml-artifacts"]):
+        with server(
+            [
+                fml,
+                "server",
+                "--listen-address",
+                f"127.0.0.1:{port}",
+                "--database-uri",
+                f"sqlite://{work}/fml.db",
+                "--artifact-root",
+                f"{work}/fml-artifacts",
+            ]
+        ):
             times["mlflow client -> fasttrackml"] = mlflow_way(f"http://127.0.0.1:{port}", args)
     finally:
         shutil.rmtree(work, ignore_errors=True)

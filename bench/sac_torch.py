@@ -211,9 +211,7 @@ class Sac:
         return {"actor": count(self.actor), "critics": count(self.critic), "cost_critics": cost}
 
     def _polyak(self, target, online):
-        pair = self._pairs.setdefault(
-            id(target), (list(target.parameters()), list(online.parameters()))
-        )
+        pair = self._pairs.setdefault(id(target), (list(target.parameters()), list(online.parameters())))
         torch._foreach_lerp_(pair[0], pair[1], self.tau)
 
     @torch.no_grad()
@@ -225,9 +223,7 @@ class Sac:
         cost = self.cost
         check = lambda which, v: v if math.isfinite(v) else sys.exit(f"{which} loss is {v}")  # noqa: E731
         with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(
-                b["next_window"], torch.randn(rows, self.action)
-            )
+            next_action, next_log_prob = self.actor.sample(b["next_window"], torch.randn(rows, self.action))
             t1, t2 = self.target(b["next_window"], next_action)
             y = b["reward"] + b["not_done"] * gamma * (torch.min(t1, t2) - alpha * next_log_prob)
         q1, q2 = self.critic(b["window"], b["action"])
@@ -270,9 +266,7 @@ class Sac:
         if cost:
             cost["optim"].step()
             cost_q_mean = cost_pi.detach().mean().item()
-            cost["sigma"] = max(
-                cost["sigma"] + cost["sigma_lr"] * (cost_q_mean - cost["threshold"]), 0.0
-            )
+            cost["sigma"] = max(cost["sigma"] + cost["sigma_lr"] * (cost_q_mean - cost["threshold"]), 0.0)
             with torch.no_grad():
                 self._polyak(cost["target"], cost["critic"])
             stats["cost_q_mean"] = cost_q_mean
@@ -325,8 +319,7 @@ def main():
     for kind in args.encoders.split(","):
         for length in args.lengths:
             for constrained in args.constrained:
-                sac = Sac(kind, length, args.obs, args.action, args.hidden, args.heads,
-                          constrained, args.horizon)
+                sac = Sac(kind, length, args.obs, args.action, args.hidden, args.heads, constrained, args.horizon)
                 batches = [
                     random_batch(args.batch, length, args.obs, args.action, generator)
                     for _ in range(min(args.updates + 3, 8))
@@ -347,25 +340,30 @@ def main():
                 act = (time.perf_counter() - started) / acts
                 counts = sac.param_counts()
                 counts["total"] = sum(counts.values())
-                print(json.dumps({
-                    "impl": "torch",
-                    "torch": torch.__version__,
-                    "threads": torch.get_num_threads(),
-                    "encoder": kind,
-                    "L": length,
-                    "constrained": constrained,
-                    "hidden": args.hidden,
-                    "heads": args.heads,
-                    "batch": args.batch,
-                    "obs": args.obs,
-                    "action": args.action,
-                    "updates": args.updates,
-                    "updates_per_s": 1.0 / update,
-                    "act_us": act * 1e6,
-                    # Acting plus one update per step, without an environment (it is polab's).
-                    "steps_per_s": 1.0 / (update + act),
-                    "params": counts,
-                }), flush=True)
+                print(
+                    json.dumps(
+                        {
+                            "impl": "torch",
+                            "torch": torch.__version__,
+                            "threads": torch.get_num_threads(),
+                            "encoder": kind,
+                            "L": length,
+                            "constrained": constrained,
+                            "hidden": args.hidden,
+                            "heads": args.heads,
+                            "batch": args.batch,
+                            "obs": args.obs,
+                            "action": args.action,
+                            "updates": args.updates,
+                            "updates_per_s": 1.0 / update,
+                            "act_us": act * 1e6,
+                            # Acting plus one update per step, without an environment (it is polab's).
+                            "steps_per_s": 1.0 / (update + act),
+                            "params": counts,
+                        }
+                    ),
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -25,9 +25,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import polab_envs  # noqa: F401  (registers the polab/... ids)
-
 import polab
+import polab_envs  # noqa: F401  (registers the polab/... ids)
 
 DEFAULTS: dict[str, Any] = {
     "env": "polab/POCanon16-v0",
@@ -62,7 +61,9 @@ def main(server: str | None, token: str | None) -> None:
     # from the job); by hand, the defaults are the run's settings.
     cfg = polab.config(DEFAULTS)
     epoch_steps = int(cfg["epoch_steps"])
-    with polab.run("cem", config=cfg, tags=["cem", "numpy"], server=server, token=token, epoch_steps=epoch_steps) as run:
+    with polab.run(
+        "cem", config=cfg, tags=["cem", "numpy"], server=server, token=token, epoch_steps=epoch_steps
+    ) as run:
         base = gym.make(cfg["env"], max_episode_steps=int(cfg["max_episode_steps"]))
         env = polab.wrap(base, run)
         obs_dim = int(np.prod(env.observation_space.shape))

@@ -20,12 +20,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import polab
 import polab_envs  # noqa: F401  (registers the polab/... ids)
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from torch import nn
-
-import polab
 
 DEFAULTS: dict[str, Any] = {
     "env": "polab/POCanon16-v0",
@@ -108,8 +107,9 @@ def flat(obs: Any) -> np.ndarray:
 def main(server: str | None, token: str | None) -> None:
     cfg = polab.config(DEFAULTS)
     torch.set_num_threads(int(cfg["threads"]))
-    with polab.run("sac-torch", config=cfg, tags=["sac", "torch"], server=server, token=token,
-                   epoch_steps=int(cfg["epoch_steps"])) as run:
+    with polab.run(
+        "sac-torch", config=cfg, tags=["sac", "torch"], server=server, token=token, epoch_steps=int(cfg["epoch_steps"])
+    ) as run:
         torch.manual_seed(run.seed)
         rng = np.random.default_rng(run.seed)
         env = polab.wrap(gym.make(cfg["env"], window="seq_length"), run)
@@ -131,8 +131,10 @@ def main(server: str | None, token: str | None) -> None:
         opt_sigma = torch.optim.Adam([log_sigma], lr=float(cfg["sigma_lr"]))
         target_entropy = -float(act_dim)
         # The limit bounds an episode's cost; the cost critics estimate a discounted sum.
-        threshold = None if limit is None else limit * (1 - gamma ** env.unwrapped.max_episode_steps) / (
-            (1 - gamma) * env.unwrapped.max_episode_steps
+        threshold = (
+            None
+            if limit is None
+            else limit * (1 - gamma**env.unwrapped.max_episode_steps) / ((1 - gamma) * env.unwrapped.max_episode_steps)
         )
         buffer = Buffer(int(cfg["buffer"]), obs_dim, act_dim)
 
@@ -196,8 +198,11 @@ def main(server: str | None, token: str | None) -> None:
             if (step + 1) % int(cfg["epoch_steps"]) == 0:
                 run.log("alpha", float(log_alpha.exp()), step=step + 1)
                 run.log("sigma", float(log_sigma.exp()) if limit is not None else 0.0, step=step + 1)
-                run.log("updates_per_second", max(0, step + 1 - int(cfg["pretrain_steps"]))
-                        / (time.perf_counter() - started), step=step + 1)
+                run.log(
+                    "updates_per_second",
+                    max(0, step + 1 - int(cfg["pretrain_steps"])) / (time.perf_counter() - started),
+                    step=step + 1,
+                )
                 with run.testing(), torch.no_grad():
                     for k in range(int(cfg["test_episodes"])):
                         t_obs, _ = test_env.reset(seed=10_000 + k)

@@ -196,6 +196,47 @@ def test_an_unreachable_server_loses_nothing_and_polab_upload_sends_it_later(ser
     assert client.series(execution["id"], "episode/length")["value"] == [200.0] * 3
 
 
+def test_polab_upload_sends_a_held_run_only_when_asked_and_a_malformed_one_never(server, tmp_path):
+    directory = tmp_path / "run"
+    with polab.run(
+        "held",
+        tags=["held"],
+        server=server.url,
+        token=server.submitter,
+        epoch_steps=200,
+        directory=directory,
+    ) as run:
+        train(run, 400, test_episodes=1)
+    assert (directory / "uploaded.json").exists()
+
+    def upload(*flags: str) -> subprocess.CompletedProcess[str]:
+        command = [
+            server.binary,
+            "upload",
+            directory,
+            *flags,
+            "--server",
+            server.url,
+            "--token",
+            server.submitter,
+        ]
+        return subprocess.run(command, capture_output=True, text=True)
+
+    refused = upload()
+    assert refused.returncode == 1
+    assert f"as execution {run.execution_id}: --again" in refused.stderr, refused.stderr
+    client = polab.Client(server.url)
+    assert client.executions(tag="held")["total"] == 1
+    assert upload("--again").returncode == 0
+    assert client.executions(tag="held")["total"] == 2
+
+    (directory / "batches" / "00000001.json").write_text('{"points": [{"name": "x"}]}')
+    broken = upload("--again")
+    assert broken.returncode == 1
+    assert "00000001.json" in broken.stderr, broken.stderr
+    assert client.executions(tag="held")["total"] == 2, "a malformed run stores nothing"
+
+
 def test_a_server_that_comes_up_late_gets_the_whole_run(tmp_path):
     port = free_port()
     submitter = token(tmp_path, "submitter")

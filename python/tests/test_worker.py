@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -158,9 +159,23 @@ def test_sigterm_to_the_worker_stops_the_script_which_flushes_and_the_job_is_rel
     client.cancel(experiment["id"])
 
 
+def running(pid: int) -> bool:
+    """Whether the process lives (a zombie, dead but not yet reaped, does not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
 def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
     script = tmp_path / "train.py"
-    script.write_text(TRAIN)
+    # The script leaves its process id where the test finds it.
+    pid = (
+        "import os, pathlib\n"
+        "pathlib.Path(os.environ['POLAB_WORK_DIR'], 'pid').write_text(str(os.getpid()))\n"
+    )
+    script.write_text(pid + TRAIN)
     (tmp_path / "store").mkdir()
     servers = serve(tmp_path / "store", lease_seconds=2.0)
     server = next(servers)
@@ -169,7 +184,7 @@ def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
         {
             "name": "killed worker",
             "command": [sys.executable, str(script)],
-            "config": {"steps": 4000, "pause": 0.1},
+            "config": {"steps": 4000, "pause": 0.3},
         }
     )
 
@@ -217,8 +232,15 @@ def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
         assert client.series(rerun, "cumulative/return")["idx"] == list(range(20))
         assert client.series(rerun, "episode/length")["value"] == [200.0] * 20
         assert client.jobs(experiment["id"])[0]["state"] == "succeeded"
+        # The first worker's script, orphaned, stopped once its attempt's uploads were refused,
+        # before its end: it ended its run as stopped, not finished.
+        work_dir = tmp_path / "first" / f"job-{killed['job_id']}"
+        orphan = int((work_dir / "pid").read_text())
+        while running(orphan):
+            assert time.monotonic() - started < 120, "the orphaned script never stopped"
+            time.sleep(0.1)
+        end = json.loads((work_dir / "polab-run-1" / "end.json").read_text())
+        assert end["outcome"] == "cancelled", end
     finally:
-        # The first worker's script, orphaned (in a process group of its own), is a short run
-        # that ends by itself.
         first.kill()
         servers.close()

@@ -3,7 +3,8 @@
 //!
 //! The directory holds `run.json` (name, tags, config, seed), `batches/NNNNNNNN.json` (points
 //! and events, in order) and, once the run ended, `end.json` (its outcome). Every file is read
-//! and checked before anything is sent, so a malformed one costs nothing on the server.
+//! and checked before anything is sent, so a malformed one costs nothing on the server. A run
+//! that a server already holds whole (`uploaded.json`) is sent again only when asked.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -20,8 +21,18 @@ use crate::platform::{ServerArgs, runtime};
 pub struct UploadArgs {
     /// The run's directory, as polab's Python package writes it.
     dir: PathBuf,
+    /// Send it even though a server already holds it (`uploaded.json`): as another run.
+    #[arg(long)]
+    again: bool,
     #[command(flatten)]
     server: ServerArgs,
+}
+
+/// `uploaded.json`: where the run already is, once a server holds all of it.
+#[derive(Debug, Deserialize)]
+struct UploadedFile {
+    server: String,
+    execution_id: i64,
 }
 
 /// One batch file: its points and events (its number is its name's).
@@ -76,6 +87,16 @@ fn batch_files(dir: &Path) -> anyhow::Result<Vec<(u64, PathBuf)>> {
 /// `polab upload`.
 pub fn run(args: UploadArgs) -> anyhow::Result<()> {
     let dir = &args.dir;
+    let uploaded = dir.join("uploaded.json");
+    if uploaded.exists() && !args.again {
+        let held: UploadedFile = read_json(&uploaded)?;
+        anyhow::bail!(
+            "{} is on {} already, as execution {}: --again sends it as another run",
+            dir.display(),
+            held.server,
+            held.execution_id
+        );
+    }
     let request: RunRequest = read_json(&dir.join("run.json"))?;
     let batches = batch_files(dir)?
         .into_iter()

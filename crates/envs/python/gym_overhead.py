@@ -23,9 +23,7 @@ def steps_per_second(env_id, seconds):
     env = gym.make(env_id)
     rng = np.random.default_rng(0)
     low, high = env.action_space.low, env.action_space.high
-    actions = rng.uniform(low, high, size=(4096,) + env.action_space.shape).astype(
-        env.action_space.dtype
-    )
+    actions = rng.uniform(low, high, size=(4096, *env.action_space.shape)).astype(env.action_space.dtype)
     env.reset(seed=0)
     steps = 0
     started = time.perf_counter()

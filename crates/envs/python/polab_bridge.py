@@ -50,8 +50,8 @@ def receive():
 def main():
     config = json.loads(sys.argv[1])
     try:
-        import numpy as np
         import gymnasium as gym
+        import numpy as np
         from gymnasium.spaces import Box
     except ImportError as e:
         fail(

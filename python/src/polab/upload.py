@@ -7,7 +7,9 @@ them (a lost lease, a bad token) ends them; the run's directory keeps everything
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -133,6 +135,11 @@ class Uploader:
             self.spool.uploaded(attempt.server, attempt.execution_id)
         except GaveUp as e:
             log.warning("polab: uploads stopped (%s); %s holds the run", e, self.spool.directory)
+            if isinstance(self.start, Attempt) and not self.closing.is_set():
+                # The attempt no longer holds its job (its worker is gone, or another attempt
+                # took over): the script's work would be for nobody, so it is asked to stop.
+                log.warning("polab: this attempt lost its job: stopping the script")
+                os.kill(os.getpid(), signal.SIGTERM)
         finally:
             self.done.set()
 
