@@ -30,8 +30,10 @@ import polab_envs  # noqa: F401  (registers the polab/... ids)
 
 DEFAULTS: dict[str, Any] = {
     "env": "polab/POCanon16-v0",
-    "steps": 20_000,
-    "epoch_steps": 2_000,
+    # An epoch of whole generations (population x max_episode_steps steps), so that each epoch
+    # holds the test episodes that follow its last generation.
+    "steps": 19_200,
+    "epoch_steps": 3_200,
     "population": 8,
     "elite": 2,
     "init_std": 0.5,

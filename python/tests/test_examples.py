@@ -19,9 +19,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_the_numpy_example_runs_through_the_queue_on_a_polab_environment(server: Server, tmp_path):
     spec = tomllib.loads((ROOT / "examples" / "cem.toml").read_text())
-    # The file as written, but short: one seed, a few thousand steps a job.
+    # The file as written, but short: one seed, a few thousand steps a job, epochs of whole
+    # generations (8 or 16 episodes of 100 steps).
     spec["seeds"] = [1]
-    spec["config"].update({"steps": 3000, "epoch_steps": 1000, "max_episode_steps": 100})
+    spec["config"].update({"steps": 4800, "epoch_steps": 1600, "max_episode_steps": 100})
     client = polab.Client(server.url, server.submitter)
     experiment = client.submit(spec)
     assert experiment["jobs"]["queued"] == 4
@@ -55,8 +56,8 @@ def test_the_numpy_example_runs_through_the_queue_on_a_polab_environment(server:
     for execution in page["items"]:
         assert execution["env"] == "polab/POCanon16-v0"
         epochs = client.series(execution["id"], "test/return")
-        assert epochs["idx"] == [0, 1, 2], "an epoch per 1000 steps"
-        assert epochs["step"] == [1000, 2000, 3000]
+        assert epochs["idx"] == [0, 1, 2], "an epoch per 1600 steps"
+        assert epochs["step"] == [1600, 3200, 4800]
         assert client.series(execution["id"], "episode/length")["value"][0] == 100.0
 
     table = client.table(experiment=experiment["id"], group_by=["population", "cost_limit"])
