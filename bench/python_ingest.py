@@ -179,7 +179,7 @@ def main() -> None:
                 f"127.0.0.1:{port}",
                 "--database-uri",
                 f"sqlite://{work}/fml.db",
-                "--artifact-root",
+                "--default-artifact-root",
                 f"{work}/fml-artifacts",
             ]
         ):

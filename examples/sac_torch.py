@@ -196,8 +196,8 @@ def main(server: str | None, token: str | None) -> None:
                             tp.mul_(1 - tau).add_(tau * p)
 
             if (step + 1) % int(cfg["epoch_steps"]) == 0:
-                run.log("alpha", float(log_alpha.exp()), step=step + 1)
-                run.log("sigma", float(log_sigma.exp()) if limit is not None else 0.0, step=step + 1)
+                run.log("alpha", log_alpha.exp().item(), step=step + 1)
+                run.log("sigma", log_sigma.exp().item() if limit is not None else 0.0, step=step + 1)
                 run.log(
                     "updates_per_second",
                     max(0, step + 1 - int(cfg["pretrain_steps"])) / (time.perf_counter() - started),
