@@ -3,7 +3,8 @@
 Each environment is made with gymnasium.make (its default wrappers included) and stepped with
 the same random actions, drawn up front from a fixed seed (scaled to each action space), resetting
 whenever an episode ends; the best of --repeats runs counts. Usage, from a virtualenv with
-gymnasium and a release build of the wheel installed (see python/envs/README.md):
+gymnasium, polab's package and a release build of the wheel installed (python/envs/README.md);
+the last rows time the same loops through polab's wrapper, recording into a run (no server):
 
     python bench/python_envs.py [--steps 100000] [--repeats 3] [--seed 0]
 """
@@ -12,20 +13,26 @@ from __future__ import annotations
 
 import argparse
 import platform
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium
 import numpy as np
+import polab
 import polab_envs
 from numpy.typing import NDArray
 
-# (label, id, gymnasium.make's keyword arguments); the first row is the baseline of the ratios.
-CASES: list[tuple[str, str, dict[str, Any]]] = [
-    ("Gymnasium Pendulum-v1", "Pendulum-v1", {}),
-    ("polab/Pendulum-v1", "polab/Pendulum-v1", {}),
-    ("polab/POCanon16-v0", "polab/POCanon16-v0", {}),
-    ("polab/POCanon16-v0, window=16", "polab/POCanon16-v0", {"window": "seq_length"}),
+# (label, id, gymnasium.make's keyword arguments, whether polab.wrap records it into a run of its
+# own, with no server); the first row is the baseline of the ratios.
+CASES: list[tuple[str, str, dict[str, Any], bool]] = [
+    ("Gymnasium Pendulum-v1", "Pendulum-v1", {}, False),
+    ("polab/Pendulum-v1", "polab/Pendulum-v1", {}, False),
+    ("polab/POCanon16-v0", "polab/POCanon16-v0", {}, False),
+    ("polab/POCanon16-v0, window=16", "polab/POCanon16-v0", {"window": "seq_length"}, False),
+    ("polab/POCanon16-v0 in polab.wrap", "polab/POCanon16-v0", {}, True),
+    ("Gymnasium Pendulum-v1 in polab.wrap", "Pendulum-v1", {}, True),
 ]
 
 
@@ -51,12 +58,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random actions")
     args = parser.parse_args()
     rows = []
-    for label, env_id, kwargs in CASES:
+    for label, env_id, kwargs, wrapped in CASES:
         env = gymnasium.make(env_id, **kwargs)
         shape = (args.steps, *env.action_space.shape)
         # The same draws for every case: both Pendulums get the same actions.
         unit = np.random.default_rng(args.seed).uniform(-1.0, 1.0, shape).astype(np.float32)
-        best = max(steps_per_second(env, unit) for _ in range(args.repeats))
+        with tempfile.TemporaryDirectory() as directory:
+            run = polab.run(label, directory=Path(directory) / "run") if wrapped else None
+            measured = polab.wrap(env, run) if run is not None else env
+            best = max(steps_per_second(measured, unit) for _ in range(args.repeats))
+            if run is not None:
+                run.close()
         rows.append((label, best))
         env.close()
     print(
