@@ -25,6 +25,13 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def mlflow_server(work: str, port: int) -> list[str]:
+    """The command line of an MLflow tracking server on a fresh SQLite store in ``work``."""
+    return [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
+            "--backend-store-uri", f"sqlite:///{work}/mlflow.db",
+            "--default-artifact-root", f"{work}/artifacts", "--workers", "2"]  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--points", type=int, default=20_000, help="points per worker")
@@ -34,22 +41,7 @@ def main() -> None:
     work = tempfile.mkdtemp(prefix="mlflow-bench-")
     port = free_port()
     server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mlflow",
-            "server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--backend-store-uri",
-            f"sqlite:///{work}/mlflow.db",
-            "--default-artifact-root",
-            f"{work}/artifacts",
-            "--workers",
-            "2",
-        ],
+        mlflow_server(work, port),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -29,7 +29,7 @@ from pathlib import Path
 import polab
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
-from mlflow_ingest import free_port
+from mlflow_ingest import free_port, mlflow_server
 
 BATCH = 1000
 
@@ -150,24 +150,7 @@ def main() -> None:
     try:
         times = polab_ways(args, work)
         port = free_port()
-        with server(
-            [
-                sys.executable,
-                "-m",
-                "mlflow",
-                "server",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--backend-store-uri",
-                f"sqlite:///{work}/mlflow.db",
-                "--default-artifact-root",
-                f"{work}/mlflow-artifacts",
-                "--workers",
-                "2",
-            ]
-        ):
+        with server(mlflow_server(str(work), port)):
             times["mlflow client -> mlflow server"] = mlflow_way(f"http://127.0.0.1:{port}", args)
         fml = shutil.which("fml") or str(Path(sys.executable).parent / "fml")
         port = free_port()

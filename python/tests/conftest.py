@@ -38,6 +38,12 @@ def binary() -> Path:
     return Path(path)
 
 
+def work_args(server: Server, directory: Path, *flags: str) -> list[str | Path]:
+    """The command line of ``polab work`` on ``server``'s queue, with its work directory."""
+    args: list[str | Path] = [server.binary, "work", "--server", server.url]
+    return [*args, "--token", server.worker, "--work-dir", directory, *flags]
+
+
 def database(directory: Path) -> str:
     """The URL of the SQLite store in ``directory``."""
     return f"sqlite://{directory / 'polab.db'}"

@@ -12,7 +12,7 @@ from pathlib import Path
 import tomllib
 
 import polab
-from tests.conftest import Server
+from tests.conftest import Server, work_args
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -30,17 +30,7 @@ def test_the_numpy_example_runs_through_the_queue_on_a_polab_environment(server:
     # The command's `python` is this interpreter: its directory first on the worker's PATH.
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     worked = subprocess.run(
-        [
-            server.binary,
-            "work",
-            "--server",
-            server.url,
-            "--token",
-            server.worker,
-            "--work-dir",
-            tmp_path / "work",
-            "--exit-when-idle",
-        ],
+        work_args(server, tmp_path / "work", "--exit-when-idle"),
         cwd=ROOT,
         env={**os.environ, "PATH": path},
         capture_output=True,

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import polab
-from tests.conftest import Server, serve
+from tests.conftest import Server, serve, work_args
 
 TRAIN = """
 import time, gymnasium, polab
@@ -37,17 +37,7 @@ with polab.run("queued", config=config, epoch_steps=200) as run:
 def work(server: Server, directory: Path) -> subprocess.CompletedProcess[str]:
     """One worker until the queue is empty."""
     return subprocess.run(
-        [
-            server.binary,
-            "work",
-            "--server",
-            server.url,
-            "--token",
-            server.worker,
-            "--work-dir",
-            directory,
-            "--exit-when-idle",
-        ],
+        work_args(server, directory, "--exit-when-idle"),
         capture_output=True,
         text=True,
         timeout=300,
@@ -124,17 +114,7 @@ def test_sigterm_to_the_worker_stops_the_script_which_flushes_and_the_job_is_rel
         }
     )
     worker = subprocess.Popen(
-        [
-            server.binary,
-            "work",
-            "--server",
-            server.url,
-            "--token",
-            server.worker,
-            "--work-dir",
-            tmp_path / "work",
-            "--exit-when-idle",
-        ],
+        work_args(server, tmp_path / "work", "--exit-when-idle"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -190,19 +170,7 @@ def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
 
     def worker(name: str, *flags: str) -> subprocess.Popen[bytes]:
         return subprocess.Popen(
-            [
-                server.binary,
-                "work",
-                "--server",
-                server.url,
-                "--token",
-                server.worker,
-                "--work-dir",
-                tmp_path / name,
-                "--name",
-                name,
-                *flags,
-            ],
+            work_args(server, tmp_path / name, "--name", name, *flags),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
