@@ -326,6 +326,11 @@ async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_outp
     }));
     let missing = s.submitter.submit(&missing).await.expect("submitted").id;
     let dir = tempfile::tempdir().expect("dir");
+    // A program that leaves a process behind, holding its output open: the job ends with the
+    // program all the same, and what it left is killed.
+    let leftover = dir.path().join("leftover.pid");
+    let careless = format!("sleep 60 & echo $! > '{}'; echo done", leftover.display());
+    let careless = submit_script(&s, &careless, &[1]).await;
     let mut w = worker(&s.url(), &token, dir.path(), "w", true);
     assert!(wait_exit(&mut w, Duration::from_secs(60)).success());
 
@@ -347,6 +352,14 @@ async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_outp
     );
     let runs = executions(&s.anonymous, experiment).await;
     assert_eq!(runs[0].env, "polab/POCanon16-v0");
+    let jobs = s.anonymous.jobs(careless).await.expect("jobs");
+    assert_eq!(jobs[0].state, JobState::Succeeded, "{:?}", jobs[0].error);
+    let pid = std::fs::read_to_string(&leftover).expect("the pid");
+    let stat = std::fs::read_to_string(format!("/proc/{}/stat", pid.trim())).unwrap_or_default();
+    assert!(
+        stat.is_empty() || stat.contains(") Z "),
+        "the process left behind was killed: {stat}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

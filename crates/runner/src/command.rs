@@ -4,8 +4,9 @@
 //! stop on as SIGTERM (SIGKILL after the grace period), and ends the attempt by the program's
 //! exit status, with the tail of its output when it failed.
 //!
-//! The program runs in a process group of its own, so that a stop reaches what it started too.
-//! A worker killed outright cannot stop it; its uploads are refused once the lease has expired.
+//! The program runs in a process group of its own, so that a stop reaches what it started too,
+//! and what it leaves running when it exits is killed with the group. A worker killed outright
+//! cannot stop it; its uploads are refused once the lease has expired.
 
 use std::collections::VecDeque;
 use std::io::Write;
@@ -87,26 +88,31 @@ async fn drain(
     }
 }
 
-/// Sends `signal` to the program's process group.
+/// Sends `signal` to the process group `group` (the program's: its id).
 #[cfg(unix)]
-fn signal(child: &Child, signal: nix::sys::signal::Signal) {
-    if let Some(pid) = child.id().and_then(|id| i32::try_from(id).ok()) {
+fn signal(group: Option<u32>, signal: nix::sys::signal::Signal) {
+    if let Some(pid) = group.and_then(|id| i32::try_from(id).ok()) {
         let _ = nix::sys::signal::killpg(nix::unistd::Pid::from_raw(pid), signal);
     }
 }
 
-/// Asks the program to stop: SIGTERM to its group (elsewhere, a kill).
-fn terminate(child: &mut Child) {
-    #[cfg(unix)]
-    signal(child, nix::sys::signal::Signal::SIGTERM);
-    #[cfg(not(unix))]
+/// Asks the program to stop: SIGTERM to its group.
+#[cfg(unix)]
+fn terminate(_child: &mut Child, group: Option<u32>) {
+    signal(group, nix::sys::signal::Signal::SIGTERM);
+}
+
+/// Asks the program to stop: where there are no signals, a kill.
+#[cfg(not(unix))]
+fn terminate(child: &mut Child, _group: Option<u32>) {
     let _ = child.start_kill();
 }
 
 /// Stops the program and what it started at once.
-fn kill(child: &mut Child) {
+#[cfg_attr(not(unix), allow(unused_variables))]
+fn kill(child: &mut Child, group: Option<u32>) {
     #[cfg(unix)]
-    signal(child, nix::sys::signal::Signal::SIGKILL);
+    signal(group, nix::sys::signal::Signal::SIGKILL);
     let _ = child.start_kill();
 }
 
@@ -183,6 +189,7 @@ pub(crate) async fn run(
         drains.push(tokio::spawn(drain(err, log.clone(), tail.clone())));
     }
 
+    let group = child.id();
     let mut kill_at = None;
     let status = loop {
         tokio::select! {
@@ -194,18 +201,21 @@ pub(crate) async fn run(
         }
         match kill_at {
             None => {
-                terminate(&mut child);
+                terminate(&mut child, group);
                 kill_at = Some(tokio::time::Instant::now() + config.grace);
             }
             Some(at) if tokio::time::Instant::now() >= at => {
                 tracing::warn!(job = %claim.job_id, "the command outlived its grace period: killed");
-                kill(&mut child);
+                kill(&mut child, group);
             }
             Some(_) => {}
         }
     };
+    // The job ends with its program: what the program left running in its group goes too, and
+    // with it the last holders of its output pipes.
+    kill(&mut child, group);
     for drained in drains {
-        let _ = drained.await;
+        let _ = tokio::time::timeout(Duration::from_secs(5), drained).await;
     }
     if kill_at.is_some() {
         return Ok(Ended::Stopped);
