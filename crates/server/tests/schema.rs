@@ -41,8 +41,10 @@ async fn schema(
              CAST(CASE WHEN is_nullable = 'YES' THEN 1 ELSE 0 END AS BIGINT) AS nullable \
              FROM information_schema.columns \
              WHERE table_schema = current_schema() AND table_name <> '_sqlx_migrations'",
+            // The indexes behind primary keys and UNIQUE constraints are PostgreSQL's own.
             "SELECT CAST(indexname AS TEXT) AS name FROM pg_indexes \
-             WHERE schemaname = current_schema() AND indexdef NOT LIKE 'CREATE UNIQUE INDEX%'",
+             WHERE schemaname = current_schema() \
+             AND indexname NOT IN (SELECT conname FROM pg_constraint)",
         ),
         // SQLite's integer primary key (the rowid) is never NULL though not declared NOT NULL.
         Dialect::Sqlite => (
