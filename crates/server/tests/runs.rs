@@ -69,6 +69,11 @@ async fn a_run_outside_the_queue_reports_with_its_attempts_token_alone() {
                 .expect("ok")
                 .stored
         );
+        // The last position there is is a position like any other.
+        let mut last = batch(1, 5);
+        last.points[0].name = "far".into();
+        last.points[0].idx = i64::MAX;
+        assert!(client.upload(run.job_id, &last).await.expect("ok").stored);
         client
             .heartbeat(run.job_id, &Heartbeat { attempt: 1 })
             .await
@@ -147,6 +152,12 @@ async fn a_run_outside_the_queue_reports_with_its_attempts_token_alone() {
             [-100.0],
             "the batch sent twice is stored once"
         );
+        let far = s
+            .anonymous
+            .series(run.execution_id, "far")
+            .await
+            .expect("series");
+        assert_eq!(far.idx, [i64::MAX]);
     }
 }
 

@@ -85,7 +85,7 @@ impl Store {
                  (execution_id, name, block, n, total, lo, hi, idx, step, wall_time) \
                  SELECT execution_id, name, idx / {BLOCK}, COUNT(*), SUM(value), MIN(value), \
                  MAX(value), MIN(idx), MIN(step), MIN(wall_time) FROM points \
-                 WHERE execution_id = $1 AND name = $2 AND idx >= $3 AND idx < $4 \
+                 WHERE execution_id = $1 AND name = $2 AND idx >= $3 AND idx <= $4 \
                  GROUP BY execution_id, name, idx / {BLOCK} \
                  ON CONFLICT (execution_id, name, block) DO UPDATE SET n = excluded.n, \
                  total = excluded.total, lo = excluded.lo, hi = excluded.hi, idx = excluded.idx, \
@@ -94,7 +94,8 @@ impl Store {
             .bind(execution.0)
             .bind(name)
             .bind(first / BLOCK * BLOCK)
-            .bind((last / BLOCK + 1) * BLOCK)
+            // The block's last position, which fits in an i64 even for the last block.
+            .bind(last / BLOCK * BLOCK + (BLOCK - 1))
             .execute(&mut *tx)
             .await?;
         }
