@@ -166,7 +166,7 @@ impl Store {
         let claim = self
             .lease(&mut tx, "$6", &caller, lease, |q| q.bind(jobs[0].0))
             .await?
-            .ok_or_else(|| StoreError::Invalid("the run's job vanished".into()))?;
+            .ok_or_else(|| StoreError::Corrupt("the run's new job could not be leased".into()))?;
         tx.commit().await?;
         Ok(RunStarted {
             experiment_id,
@@ -176,14 +176,13 @@ impl Store {
             lease_seconds: claim.lease_seconds,
             token: claim
                 .token
-                .ok_or_else(|| StoreError::Invalid("a run's attempt has a token".into()))?,
+                .ok_or_else(|| StoreError::Corrupt("the run's attempt got no token".into()))?,
         })
     }
 
-    /// Leases the job `pick` selects (SQL for its id, whose parameters from `$6` on `bind`
-    /// binds; `$5` is the queued state) to `request`'s
-    /// worker and opens its execution; a job that runs a command, or a run, gets a token for
-    /// its attempt.
+    /// Leases the job `pick` selects to `request`'s worker and opens its execution; a job that
+    /// runs a command, or a run, gets a token for its attempt. `pick` is SQL for the job's id:
+    /// `$5` in it is the queued state, and `bind` binds its own parameters from `$6` on.
     async fn lease(
         &self,
         tx: &mut sqlx::Transaction<'static, sqlx::Any>,
