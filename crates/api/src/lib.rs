@@ -15,12 +15,14 @@ mod client;
 mod ids;
 pub mod metrics;
 mod query;
+mod search;
 mod spec;
 mod whole;
 
 pub use client::{Client, ClientError};
 pub use ids::{ExecutionId, ExperimentId, JobId, Token, TokenId};
 pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
+pub use search::{Comparison, METRIC_PREFIX, MetricFilter, MetricSpec, SortKey, Summary};
 pub use spec::{
     COST_LIMIT_PATH, ENCODER_PATH, ENV_PATH, JobSpec, SEED_PATH, VARIANT_PATH, flatten, set_path,
 };
@@ -496,6 +498,10 @@ pub struct Execution {
     pub ended_at: Option<i64>,
     /// The error, if it failed.
     pub error: Option<String>,
+    /// The figures of its results that the list was asked for (`column=SPEC`), by spec; null
+    /// where it has no such series. Absent when none was asked for.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub metrics: BTreeMap<String, Option<f64>>,
 }
 
 /// An execution with its resolved configuration.
@@ -624,7 +630,7 @@ pub const MAX_PAGE: u64 = 1000;
 /// Filters of the executions list, as query parameters. Hyperparameters filter as
 /// `param.PATH=VALUE` (for example `param.agent.cost_limit=20`), where VALUE is JSON or a bare
 /// string.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct ExecutionFilter {
     /// Only this execution.
     pub id: Option<ExecutionId>,
@@ -640,8 +646,14 @@ pub struct ExecutionFilter {
     pub tag: Option<String>,
     /// Dotted hyperparameter paths and the JSON value each must have.
     pub params: Vec<(String, Value)>,
-    /// Sort key (one of [`SORT_KEYS`]), `-` in front for descending; `-id` when absent.
+    /// Comparisons that a figure of the results must pass (`metric.SPEC OP NUMBER`).
+    pub metrics: Vec<MetricFilter>,
+    /// Sort key (one of [`SORT_KEYS`] or `metric.SPEC`), `-` in front for descending; `-id`
+    /// when absent.
     pub sort: Option<String>,
+    /// Figures of the results that the executions list shows beside each execution
+    /// (`column=SPEC`, repeated).
+    pub columns: Vec<MetricSpec>,
     /// Page size (at most 1000; 100 when absent).
     pub limit: Option<u64>,
     /// Results to skip.
@@ -697,6 +709,12 @@ impl ExecutionFilter {
         for (path, value) in &self.params {
             q.push((format!("param.{path}"), value.to_string()));
         }
+        q.extend(self.metrics.iter().map(MetricFilter::to_pair));
+        q.extend(
+            self.columns
+                .iter()
+                .map(|c| ("column".to_owned(), c.to_string())),
+        );
         q
     }
 
@@ -719,14 +737,10 @@ impl ExecutionFilter {
                 "state" => f.state = Some(v.parse()?),
                 "tag" => f.tag = Some(v.clone()),
                 "sort" => {
-                    if !SORT_KEYS.contains(&v.strip_prefix('-').unwrap_or(v)) {
-                        return Err(format!(
-                            "cannot sort by `{v}`: by one of {}, `-` in front for descending",
-                            SORT_KEYS.join(", ")
-                        ));
-                    }
+                    SortKey::parse(v)?;
                     f.sort = Some(v.clone());
                 }
+                "column" => f.columns.push(v.parse()?),
                 "limit" => {
                     let limit = int(k, v)? as u64;
                     if limit > MAX_PAGE {
@@ -735,6 +749,7 @@ impl ExecutionFilter {
                     f.limit = Some(limit);
                 }
                 "offset" => f.offset = Some(int(k, v)? as u64),
+                _ if k.starts_with(METRIC_PREFIX) => f.metrics.push(MetricFilter::from_pair(k, v)?),
                 _ => match k.strip_prefix("param.") {
                     Some(path) if !path.is_empty() => {
                         f.params.push((path.to_owned(), report::query_value(v)));
@@ -761,7 +776,9 @@ mod tests {
                 ("agent.cost_limit".into(), Value::from(20.0)),
                 ("agent.encoder.kind".into(), Value::from("gru")),
             ],
-            sort: Some("-started_at".into()),
+            metrics: vec!["metric.final/test/cost<=20".parse().expect("a filter")],
+            sort: Some("-metric.mean(test/return,5)".into()),
+            columns: vec!["max(test/return)".parse().expect("a spec")],
             limit: Some(10),
             ..Default::default()
         };

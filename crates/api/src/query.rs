@@ -30,9 +30,17 @@ pub struct ExecutionQuery {
     pub state: Option<ExecutionState>,
     /// Only executions of experiments with this tag.
     pub tag: Option<String>,
-    /// Sort key (one of `SORT_KEYS`), `-` in front for descending; `-id` when absent.
-    #[param(pattern = "^-?(id|started_at|ended_at|env|encoder|seed|state|attempt)$")]
+    /// Sort key: one of `SORT_KEYS`, or `metric.SPEC` for a figure of the results (executions
+    /// without it last); `-` in front for descending; `-id` when absent. A SPEC is `NAME` (the
+    /// series' last value), `max(NAME)`, `min(NAME)`, `mean(NAME)` or `mean(NAME,K)` (the mean of
+    /// its last K points). Executions also filter by their results: a pair whose text is
+    /// `metric.SPEC OP NUMBER`, OP one of `<`, `<=`, `>`, `>=`, `=`, `!=` (such as
+    /// `metric.final/test/return>100`).
+    #[param(pattern = "^-?(id|started_at|ended_at|env|encoder|seed|state|attempt|metric\\..+)$")]
     pub sort: Option<String>,
+    /// Figures of the results (SPECs, as for `sort`) to list beside each execution, in its
+    /// `metrics`.
+    pub column: Option<Vec<String>>,
     /// Page size; 100 when absent.
     #[param(minimum = 0, maximum = 1000)]
     pub limit: Option<u64>,

@@ -18,6 +18,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
+pub mod changes;
 mod http;
 pub mod results;
 pub mod store;

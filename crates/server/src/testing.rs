@@ -208,3 +208,59 @@ pub fn claim_request(worker: &str) -> ClaimRequest {
 pub async fn submit(s: &TestServer, value: Value) -> polab_api::Experiment {
     s.submitter.submit(&spec(value)).await.expect("submitted")
 }
+
+/// Two experiments: Canon with cost limits 5 and 10 by seeds 1 and 2, Sail with one seed. Each
+/// run has six epochs whose figures encode its cost limit and seed, and 2000 episodes: the
+/// results service's tests (and its browser test) read them.
+pub async fn seed_results(s: &TestServer) {
+    submit(
+        s,
+        json!({
+            "name": "canon", "seeds": [1, 2], "config": {"env": "POCanon16-v0"},
+            "grid": {"agent.cost_limit": [5, 10]},
+        }),
+    )
+    .await;
+    submit(s, json!({"name": "sail", "seeds": [1], "config": {"env": "POSail20-v0", "agent": {"cost_limit": 5}}})).await;
+    while let Some(claim) = next_claim(s, "w").await {
+        let limit = claim.config["agent"]["cost_limit"]
+            .as_f64()
+            .expect("a limit");
+        let seed = claim.config["seed"].as_f64().expect("a seed");
+        let mut points = Vec::new();
+        for e in 0..6i64 {
+            let ef = e as f64;
+            for (name, value) in [
+                ("test/return", 10.0 * limit + seed + ef),
+                ("test/cost", limit + seed - ef),
+                ("train/return", limit + ef),
+                ("train/cost", seed),
+                ("cumulative/return", 100.0 * (ef + 1.0)),
+                ("cumulative/cost", 10.0 * (ef + 1.0)),
+            ] {
+                points.push(polab_api::Point {
+                    name: name.into(),
+                    idx: e,
+                    step: 1000 * (e + 1),
+                    wall_time: 10.0 * (ef + 1.0),
+                    value,
+                });
+            }
+        }
+        points.extend((0..2000).map(|i| polab_api::Point {
+            name: "episode/return".into(),
+            idx: 3 * i,
+            step: 3 * i,
+            wall_time: i as f64 * 0.01,
+            value: (i as f64 * 0.01).sin() * limit + seed,
+        }));
+        let batch = polab_api::Batch {
+            attempt: claim.attempt,
+            seq: 0,
+            points,
+            events: vec![],
+        };
+        s.worker.upload(claim.job_id, &batch).await.expect("upload");
+        finish(s, &claim, polab_api::Outcome::Succeeded).await;
+    }
+}

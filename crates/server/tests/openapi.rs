@@ -72,7 +72,12 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
         for param in op["parameters"].as_array().cloned().unwrap_or_default() {
             let name = param["name"].as_str().expect("a name");
             let in_path = path.contains(&format!("{{{name}}}"));
-            let place = if in_path { "path" } else { "query" };
+            // The stream's resumption is the header that Server-Sent Events define.
+            let place = match name {
+                _ if in_path => "path",
+                "Last-Event-ID" => "header",
+                _ => "query",
+            };
             assert_eq!(
                 param["in"], place,
                 "{method} {path}: `{name}` in the {place}"
@@ -105,7 +110,7 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
         .expect("a sort")["schema"];
     assert_eq!(
         sort["pattern"],
-        format!("^-?({})$", polab_api::SORT_KEYS.join("|")),
-        "the sort keys are the store's"
+        format!("^-?({}|metric\\..+)$", polab_api::SORT_KEYS.join("|")),
+        "the sort keys are the store's, and its results' figures"
     );
 }

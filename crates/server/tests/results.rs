@@ -4,68 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use polab_api::{
-    Band, Batch, Chart, ChartStyle, ExecutionFilter, Format, Outcome, Point, TableRequest, XAxis,
-};
-use polab_server::testing::{DIALECTS, TestServer, finish, next_claim, server, submit};
+use polab_api::{Band, Chart, ChartStyle, ExecutionFilter, Format, TableRequest, XAxis};
+use polab_server::testing::{DIALECTS, TestServer, seed_results, server};
 use polab_server::{Dialect, Settings};
 use reqwest::StatusCode;
 use serde_json::json;
-
-/// Two experiments: Canon with cost limits 5 and 10 by seeds 1 and 2, Sail with one seed. Each
-/// run has six epochs whose figures encode its cost limit and seed, and 2000 episodes.
-async fn seed(s: &TestServer) {
-    submit(
-        s,
-        json!({
-            "name": "canon", "seeds": [1, 2], "config": {"env": "POCanon16-v0"},
-            "grid": {"agent.cost_limit": [5, 10]},
-        }),
-    )
-    .await;
-    submit(s, json!({"name": "sail", "seeds": [1], "config": {"env": "POSail20-v0", "agent": {"cost_limit": 5}}})).await;
-    while let Some(claim) = next_claim(s, "w").await {
-        let limit = claim.config["agent"]["cost_limit"]
-            .as_f64()
-            .expect("a limit");
-        let seed = claim.config["seed"].as_f64().expect("a seed");
-        let mut points = Vec::new();
-        for e in 0..6i64 {
-            let ef = e as f64;
-            for (name, value) in [
-                ("test/return", 10.0 * limit + seed + ef),
-                ("test/cost", limit + seed - ef),
-                ("train/return", limit + ef),
-                ("train/cost", seed),
-                ("cumulative/return", 100.0 * (ef + 1.0)),
-                ("cumulative/cost", 10.0 * (ef + 1.0)),
-            ] {
-                points.push(Point {
-                    name: name.into(),
-                    idx: e,
-                    step: 1000 * (e + 1),
-                    wall_time: 10.0 * (ef + 1.0),
-                    value,
-                });
-            }
-        }
-        points.extend((0..2000).map(|i| Point {
-            name: "episode/return".into(),
-            idx: 3 * i,
-            step: 3 * i,
-            wall_time: i as f64 * 0.01,
-            value: (i as f64 * 0.01).sin() * limit + seed,
-        }));
-        let batch = Batch {
-            attempt: claim.attempt,
-            seq: 0,
-            points,
-            events: vec![],
-        };
-        s.worker.upload(claim.job_id, &batch).await.expect("upload");
-        finish(s, &claim, Outcome::Succeeded).await;
-    }
-}
 
 fn canon() -> ExecutionFilter {
     ExecutionFilter {
@@ -96,7 +39,7 @@ async fn get(s: &TestServer, query: &str) -> reqwest::Response {
 async fn charts_tables_and_metrics_over_http_on_both_stores() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
-        seed(&s).await;
+        seed_results(&s).await;
         let metrics = s.anonymous.metrics(&canon()).await.expect("metrics");
         assert_eq!(metrics.len(), 7, "{dialect:?}: {metrics:?}");
         assert_eq!(
@@ -272,7 +215,7 @@ fn pdflatex(dir: &Path, name: &str, source: &str) -> PathBuf {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn latex_figures_and_tables_compile_with_pdflatex() {
     let (s, _db) = server(Dialect::Sqlite, Settings::default()).await;
-    seed(&s).await;
+    seed_results(&s).await;
     let dir = tempfile::tempdir().expect("a directory");
     let style = ChartStyle {
         smooth: 0.3,
@@ -322,7 +265,7 @@ async fn latex_figures_and_tables_compile_with_pdflatex() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_web_pages_work_in_headless_chromium() {
     let (s, _db) = server(Dialect::Sqlite, Settings::default()).await;
-    seed(&s).await;
+    seed_results(&s).await;
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let node_path = std::env::var("POLAB_NODE_PATH")
         .map(PathBuf::from)

@@ -26,6 +26,7 @@ mod health;
 mod jobs;
 mod responses;
 mod results;
+mod stream;
 mod tokens;
 mod vocabulary;
 
@@ -77,6 +78,7 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(executions::execution_events))
         .routes(routes!(tokens::create_token))
         .routes(routes!(vocabulary::vocabulary))
+        .routes(routes!(stream::stream))
 }
 
 /// The OpenAPI document of every route.

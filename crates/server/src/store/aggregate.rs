@@ -207,20 +207,16 @@ impl Store {
         // Every execution of the selection has a row, so that one with no figures still counts.
         let mut sql = self.grouped_selection(filter, group_by);
         sql.push(
-            " SELECT sel.grp AS grp, sel.eid AS eid, p.name AS name, p.value AS value, \
-                  p.wall_time AS wall_time FROM sel LEFT JOIN points p ON p.execution_id = sel.eid",
+            " SELECT sel.grp AS grp, sel.eid AS eid, s.name AS name, s.last_value AS value, \
+                  s.last_wall_time AS wall_time FROM sel LEFT JOIN series s ON s.execution_id = sel.eid",
         );
-        names(&mut sql, "p.name", last);
+        names(&mut sql, "s.name", last);
         sql.push(
-            " AND p.idx = (SELECT MAX(q.idx) FROM points q \
-                  WHERE q.execution_id = p.execution_id AND q.name = p.name)",
+            " UNION ALL SELECT sel.grp, sel.eid, s.name, s.total / s.n, 0.0 \
+                  FROM sel JOIN series s ON s.execution_id = sel.eid WHERE 1 = 1",
         );
-        sql.push(
-            " UNION ALL SELECT sel.grp, sel.eid, b.name, SUM(b.total) / SUM(b.n), 0.0 \
-                  FROM sel JOIN point_blocks b ON b.execution_id = sel.eid WHERE 1 = 1",
-        );
-        names(&mut sql, "b.name", mean);
-        sql.push(" GROUP BY sel.grp, sel.eid, b.name ORDER BY 1, 2");
+        names(&mut sql, "s.name", mean);
+        sql.push(" ORDER BY 1, 2");
         let mut groups: Vec<GroupFigures> = Vec::new();
         let mut last_seen: Option<(String, i64)> = None;
         let mut last_group: Option<String> = None;

@@ -11,6 +11,7 @@ use sqlx::any::AnyRow;
 use super::sql::{Arg, Sql, insert_rows};
 use super::{Result, Store, StoreError, canonical, json, now_ms, parse};
 use crate::Resolve;
+use crate::changes::Change;
 
 const JOB_COLUMNS: &str = "id, experiment_id, state, attempt, params, env, encoder, seed, error";
 
@@ -55,10 +56,18 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         // A command's configuration is its own business: it is stored as submitted.
         let resolve = spec.command.is_none().then_some(resolve);
-        let (id, _) = self
+        let (id, jobs) = self
             .insert_experiment(&mut tx, spec, resolve, false)
             .await?;
         tx.commit().await?;
+        for job in jobs {
+            self.changes.publish(Change::Job {
+                job,
+                experiment: id,
+                state: JobState::Queued,
+                execution: None,
+            });
+        }
         self.experiment(id).await
     }
 

@@ -1,12 +1,14 @@
-//! Ingest: a worker's batch of points and events, stored once however often it is sent, and
-//! the point blocks that aggregations read.
+//! Ingest: a worker's batch of points and events, stored once however often it is sent, with
+//! the point blocks that aggregations read and the summary of each series that searches read.
 
 use std::collections::BTreeMap;
 
-use polab_api::{Batch, JobId};
+use polab_api::{Batch, JobId, Point};
+use sqlx::Row;
 
 use super::sql::{Arg, insert_rows};
 use super::{Result, Store, StoreError};
+use crate::changes::Change;
 
 /// Positions per row of `point_blocks` (also spelled out in its migration).
 const BLOCK: i64 = 16;
@@ -37,7 +39,7 @@ impl Store {
             return Err(StoreError::Invalid("batch numbers start at 0".into()));
         }
         let mut tx = self.pool.begin().await?;
-        let execution = Self::leased_execution(&mut tx, job, batch.attempt).await?;
+        let (execution, experiment) = Self::leased_execution(&mut tx, job, batch.attempt).await?;
         let fresh = sqlx::query(
             "INSERT INTO batches (execution_id, seq) VALUES ($1, $2) ON CONFLICT DO NOTHING",
         )
@@ -50,12 +52,13 @@ impl Store {
         if !fresh {
             return Ok(false);
         }
-        // A point already held (re-sent in another batch) keeps its first value.
-        insert_rows(
+        // A point already held (re-sent in another batch) keeps its first value, and is not
+        // returned: what follows counts each point once.
+        let stored = insert_rows(
             self.dialect,
             &mut tx,
             "INSERT INTO points (execution_id, name, idx, step, wall_time, value) VALUES ",
-            " ON CONFLICT DO NOTHING",
+            " ON CONFLICT DO NOTHING RETURNING name, idx, step, wall_time, value",
             batch
                 .points
                 .iter()
@@ -72,14 +75,24 @@ impl Store {
                 .collect(),
         )
         .await?;
-        // The blocks this batch touched, rebuilt from the points now held (so that a point sent
-        // again counts once).
-        let mut spans: BTreeMap<&str, (i64, i64)> = BTreeMap::new();
-        for p in &batch.points {
-            let span = spans.entry(&p.name).or_insert((p.idx, p.idx));
-            *span = (span.0.min(p.idx), span.1.max(p.idx));
+        let mut grown: BTreeMap<String, Growth> = BTreeMap::new();
+        for row in &stored {
+            let point = Point {
+                name: row.try_get("name")?,
+                idx: row.try_get("idx")?,
+                step: row.try_get("step")?,
+                wall_time: row.try_get("wall_time")?,
+                value: row.try_get("value")?,
+            };
+            match grown.get_mut(&point.name) {
+                Some(growth) => growth.add(point),
+                None => {
+                    grown.insert(point.name.clone(), Growth::new(point));
+                }
+            }
         }
-        for (name, (first, last)) in spans {
+        // The blocks the new points fall in, rebuilt from the points now held.
+        for (name, growth) in &grown {
             sqlx::query(&format!(
                 "INSERT INTO point_blocks \
                  (execution_id, name, block, n, total, lo, hi, idx, step, wall_time) \
@@ -92,13 +105,50 @@ impl Store {
                  step = excluded.step, wall_time = excluded.wall_time"
             ))
             .bind(execution.0)
-            .bind(name)
-            .bind(first / BLOCK * BLOCK)
+            .bind(name.as_str())
+            .bind(growth.first_idx / BLOCK * BLOCK)
             // The block's last position, which fits in an i64 even for the last block.
-            .bind(last / BLOCK * BLOCK + (BLOCK - 1))
+            .bind(growth.last.idx / BLOCK * BLOCK + (BLOCK - 1))
             .execute(&mut *tx)
             .await?;
         }
+        // Each series' summary row, grown by the new points. SET reads the row as it was.
+        insert_rows(
+            self.dialect,
+            &mut tx,
+            "INSERT INTO series (execution_id, name, n, total, lo, hi, last_idx, last_step, \
+             last_wall_time, last_value) VALUES ",
+            " ON CONFLICT (execution_id, name) DO UPDATE SET n = series.n + excluded.n, \
+             total = series.total + excluded.total, \
+             lo = CASE WHEN excluded.lo < series.lo THEN excluded.lo ELSE series.lo END, \
+             hi = CASE WHEN excluded.hi > series.hi THEN excluded.hi ELSE series.hi END, \
+             last_idx = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_idx ELSE series.last_idx END, \
+             last_step = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_step ELSE series.last_step END, \
+             last_wall_time = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_wall_time ELSE series.last_wall_time END, \
+             last_value = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_value ELSE series.last_value END",
+            grown
+                .iter()
+                .map(|(name, g)| {
+                    vec![
+                        Arg::from(execution),
+                        Arg::Text(name.clone()),
+                        Arg::Int(g.n),
+                        Arg::Real(g.total),
+                        Arg::Real(g.lo),
+                        Arg::Real(g.hi),
+                        Arg::Int(g.last.idx),
+                        Arg::Int(g.last.step),
+                        Arg::Real(g.last.wall_time),
+                        Arg::Real(g.last.value),
+                    ]
+                })
+                .collect(),
+        )
+        .await?;
         insert_rows(
             self.dialect,
             &mut tx,
@@ -120,6 +170,49 @@ impl Store {
         )
         .await?;
         tx.commit().await?;
+        if !grown.is_empty() {
+            self.changes.publish(Change::Points {
+                job,
+                experiment,
+                execution,
+                names: grown.into_keys().collect(),
+            });
+        }
         Ok(true)
+    }
+}
+
+/// What a batch added to one series: the count, sum and extremes of its new points, the first
+/// position and the last point.
+struct Growth {
+    n: i64,
+    total: f64,
+    lo: f64,
+    hi: f64,
+    first_idx: i64,
+    last: Point,
+}
+
+impl Growth {
+    fn new(point: Point) -> Self {
+        Self {
+            n: 1,
+            total: point.value,
+            lo: point.value,
+            hi: point.value,
+            first_idx: point.idx,
+            last: point,
+        }
+    }
+
+    fn add(&mut self, point: Point) {
+        self.n += 1;
+        self.total += point.value;
+        self.lo = self.lo.min(point.value);
+        self.hi = self.hi.max(point.value);
+        self.first_idx = self.first_idx.min(point.idx);
+        if point.idx > self.last.idx {
+            self.last = point;
+        }
     }
 }

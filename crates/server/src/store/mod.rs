@@ -18,6 +18,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde_json::Value;
 use sqlx::AnyPool;
+
+use crate::changes::Changes;
 use sqlx::any::AnyPoolOptions;
 
 mod aggregate;
@@ -59,11 +61,12 @@ pub enum StoreError {
 
 type Result<T> = std::result::Result<T, StoreError>;
 
-/// The store.
+/// The store, and the changes it tells its listeners of.
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: AnyPool,
     dialect: Dialect,
+    changes: Changes,
 }
 
 /// The time now, in Unix milliseconds.
@@ -139,7 +142,11 @@ impl Store {
         }
         .connect(&url)
         .await?;
-        let store = Self { pool, dialect };
+        let store = Self {
+            pool,
+            dialect,
+            changes: Changes::default(),
+        };
         match dialect {
             Dialect::Postgres => sqlx::migrate!("../../migrations/postgres").run(&store.pool),
             Dialect::Sqlite => sqlx::migrate!("../../migrations/sqlite").run(&store.pool),
@@ -160,5 +167,10 @@ impl Store {
     /// The database it runs on.
     pub fn dialect(&self) -> Dialect {
         self.dialect
+    }
+
+    /// The changes it makes, as they are made.
+    pub fn changes(&self) -> &Changes {
+        &self.changes
     }
 }

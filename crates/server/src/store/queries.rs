@@ -2,8 +2,8 @@
 //! metric names and setting values of a selection.
 
 use polab_api::{
-    Execution, ExecutionDetail, ExecutionFilter, ExecutionId, ExperimentId, JobId, Page, RunEvent,
-    SORT_KEYS, Series, SeriesInfo,
+    Execution, ExecutionDetail, ExecutionFilter, ExecutionId, ExperimentId, JobId, MetricSpec,
+    Page, RunEvent, Series, SeriesInfo, SortKey, Summary,
 };
 use serde_json::Value;
 use sqlx::Row;
@@ -32,7 +32,33 @@ fn execution(row: &AnyRow) -> Result<Execution> {
         started_at: row.try_get("started_at")?,
         ended_at: row.try_get("ended_at")?,
         error: row.try_get("error")?,
+        metrics: Default::default(),
     })
+}
+
+/// Pushes a figure of execution `e`'s results, as a scalar subquery: NULL where `e` has no such
+/// series.
+fn push_figure(sql: &mut Sql, spec: &MetricSpec) {
+    let column = match spec.summary {
+        Summary::Last => "s.last_value",
+        Summary::Max => "s.hi",
+        Summary::Min => "s.lo",
+        Summary::Mean => "s.total / s.n",
+        Summary::MeanOfLast(k) => {
+            sql.push(
+                "(SELECT AVG(t.value) FROM (SELECT q.value AS value FROM points q \
+                 WHERE q.execution_id = e.id AND q.name = ",
+            )
+            .bind(spec.name.as_str())
+            .push(&format!(" ORDER BY q.idx DESC LIMIT {k}) t)"));
+            return;
+        }
+    };
+    sql.push(&format!(
+        "(SELECT {column} FROM series s WHERE s.execution_id = e.id AND s.name = "
+    ))
+    .bind(spec.name.as_str())
+    .push(")");
 }
 
 impl Store {
@@ -68,18 +94,21 @@ impl Store {
                 .bind(canonical(value))
                 .push(")");
         }
+        // NULL, for an execution without the series, passes no comparison.
+        for metric in &filter.metrics {
+            conditions.push(" AND ");
+            push_figure(conditions, &metric.spec);
+            conditions
+                .push(&format!(" {} ", metric.comparison.symbol()))
+                .bind(metric.value);
+        }
     }
 
-    /// Executions matching a filter, sorted and paged.
+    /// Executions matching a filter, sorted and paged, with the figures of their results that
+    /// the filter asks for as columns.
     pub async fn executions(&self, filter: &ExecutionFilter) -> Result<Page<Execution>> {
-        let sort = filter.sort.as_deref().unwrap_or("-id");
-        let (column, descending) = match sort.strip_prefix('-') {
-            Some(column) => (column, true),
-            None => (sort, false),
-        };
-        if !SORT_KEYS.contains(&column) {
-            return Err(StoreError::Invalid(format!("cannot sort by `{column}`")));
-        }
+        let (key, descending) =
+            SortKey::parse(filter.sort.as_deref().unwrap_or("-id")).map_err(StoreError::Invalid)?;
         let limit = filter.limit.unwrap_or(100);
         if limit > polab_api::MAX_PAGE {
             return Err(StoreError::Invalid(format!(
@@ -95,15 +124,24 @@ impl Store {
             .fetch_one(&self.pool)
             .await?
             .try_get::<i64, _>("n")? as u64;
-        let mut select = Sql::new(
-            self.dialect,
-            &format!("SELECT {EXECUTION_COLUMNS} FROM executions e JOIN jobs j ON j.id = e.job_id"),
-        );
+        let mut select = Sql::new(self.dialect, &format!("SELECT {EXECUTION_COLUMNS}"));
+        for (k, spec) in filter.columns.iter().enumerate() {
+            select.push(", ");
+            push_figure(&mut select, spec);
+            select.push(&format!(" AS m{k}"));
+        }
+        select.push(" FROM executions e JOIN jobs j ON j.id = e.job_id");
         Self::push_conditions(&mut select, filter);
-        select.push(&format!(
-            " ORDER BY e.{column} {direction}, e.id {direction} LIMIT "
-        ));
+        select.push(" ORDER BY ");
+        match key {
+            SortKey::Column(column) => select.push(&format!("e.{column} {direction}")),
+            SortKey::Metric(spec) => {
+                push_figure(&mut select, &spec);
+                select.push(&format!(" {direction} NULLS LAST"))
+            }
+        };
         select
+            .push(&format!(", e.id {direction} LIMIT "))
             .bind(limit as i64)
             .push(" OFFSET ")
             .bind(filter.offset.unwrap_or(0) as i64);
@@ -112,7 +150,14 @@ impl Store {
             .fetch_all(&self.pool)
             .await?
             .iter()
-            .map(execution)
+            .map(|row| {
+                let mut item = execution(row)?;
+                for (k, spec) in filter.columns.iter().enumerate() {
+                    let value: Option<f64> = row.try_get(format!("m{k}").as_str())?;
+                    item.metrics.insert(spec.to_string(), value);
+                }
+                Ok(item)
+            })
             .collect::<Result<_>>()?;
         Ok(Page { total, items })
     }
@@ -140,11 +185,11 @@ impl Store {
     pub async fn metric_names(&self, filter: &ExecutionFilter) -> Result<Vec<String>> {
         let mut sql = Sql::new(
             self.dialect,
-            "SELECT DISTINCT b.name AS name FROM point_blocks b \
-             WHERE b.execution_id IN (SELECT e.id FROM executions e",
+            "SELECT DISTINCT s.name AS name FROM series s \
+             WHERE s.execution_id IN (SELECT e.id FROM executions e",
         );
         Self::push_conditions(&mut sql, filter);
-        sql.push(") ORDER BY b.name");
+        sql.push(") ORDER BY s.name");
         sql.query()
             .fetch_all(&self.pool)
             .await?
@@ -181,21 +226,19 @@ impl Store {
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| StoreError::NotFound(format!("no execution {id}")))?;
-        let series = sqlx::query(
-            "SELECT name, CAST(SUM(n) AS BIGINT) AS n FROM point_blocks WHERE execution_id = $1 \
-             GROUP BY name ORDER BY name",
-        )
-        .bind(id.0)
-        .fetch_all(&self.pool)
-        .await?
-        .iter()
-        .map(|r| {
-            Ok(SeriesInfo {
-                name: r.try_get("name")?,
-                points: r.try_get::<i64, _>("n")? as u64,
-            })
-        })
-        .collect::<Result<_>>()?;
+        let series =
+            sqlx::query("SELECT name, n FROM series WHERE execution_id = $1 ORDER BY name")
+                .bind(id.0)
+                .fetch_all(&self.pool)
+                .await?
+                .iter()
+                .map(|r| {
+                    Ok(SeriesInfo {
+                        name: r.try_get("name")?,
+                        points: r.try_get::<i64, _>("n")? as u64,
+                    })
+                })
+                .collect::<Result<_>>()?;
         Ok(ExecutionDetail {
             execution: execution(&row)?,
             config: json(&row.try_get::<String, _>("config")?)?,

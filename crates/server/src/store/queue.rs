@@ -12,6 +12,7 @@ use sqlx::Row;
 
 use super::tokens::{ATTEMPT_PREFIX, new_secret};
 use super::{Result, Store, StoreError, hash_token, json, millis, now_ms, parse};
+use crate::changes::Change;
 
 type AnyQuery<'q> = sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>>;
 
@@ -30,14 +31,15 @@ impl Store {
         self.experiment(id).await?;
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        sqlx::query(
-            "UPDATE jobs SET state = $3, updated_at = $2 WHERE experiment_id = $1 AND state = $4",
+        let cancelled = sqlx::query(
+            "UPDATE jobs SET state = $3, updated_at = $2 WHERE experiment_id = $1 AND state = $4 \
+             RETURNING id",
         )
         .bind(id.0)
         .bind(now)
         .bind(JobState::Cancelled.as_str())
         .bind(JobState::Queued.as_str())
-        .execute(&mut *tx)
+        .fetch_all(&mut *tx)
         .await?;
         sqlx::query(
             "UPDATE jobs SET cancel_requested = 1, updated_at = $2 \
@@ -49,6 +51,14 @@ impl Store {
         .execute(&mut *tx)
         .await?;
         tx.commit().await?;
+        for row in &cancelled {
+            self.changes.publish(Change::Job {
+                job: JobId(row.try_get("id")?),
+                experiment: id,
+                state: JobState::Cancelled,
+                execution: None,
+            });
+        }
         self.experiment(id).await
     }
 
@@ -66,7 +76,7 @@ impl Store {
                             ELSE error END, \
                expired = expired + 1, worker = NULL, lease_until = NULL, updated_at = $1 \
              WHERE state = $5 AND lease_until < $1 \
-             RETURNING id, attempt, state",
+             RETURNING id, experiment_id, attempt, state",
         )
         .bind(now)
         .bind(JobState::Cancelled.as_str())
@@ -76,26 +86,35 @@ impl Store {
         .fetch_all(&mut *tx)
         .await?;
         let mut expired = Expired::default();
+        let mut changes = Vec::with_capacity(rows.len());
         for row in &rows {
             let state: JobState = parse(&row.try_get::<String, _>("state")?)?;
             match state {
                 JobState::Failed => expired.failed += 1,
                 _ => expired.requeued += 1,
             }
-            sqlx::query(
+            let job = JobId(row.try_get("id")?);
+            let lost = sqlx::query(
                 "UPDATE executions SET state = $4, ended_at = $3, \
                  error = 'the worker stopped renewing its lease' \
-                 WHERE job_id = $1 AND attempt = $2 AND state = $5",
+                 WHERE job_id = $1 AND attempt = $2 AND state = $5 RETURNING id",
             )
-            .bind(row.try_get::<i64, _>("id")?)
+            .bind(job.0)
             .bind(row.try_get::<i64, _>("attempt")?)
             .bind(now)
             .bind(ExecutionState::Lost.as_str())
             .bind(ExecutionState::Running.as_str())
-            .execute(&mut *tx)
+            .fetch_optional(&mut *tx)
             .await?;
+            changes.push(Change::Job {
+                job,
+                experiment: ExperimentId(row.try_get("experiment_id")?),
+                state,
+                execution: lost.map(|r| r.try_get("id").map(ExecutionId)).transpose()?,
+            });
         }
         tx.commit().await?;
+        changes.into_iter().for_each(|c| self.changes.publish(c));
         Ok(expired)
     }
 
@@ -128,7 +147,7 @@ impl Store {
                  ORDER BY priority DESC, id LIMIT 1 {})",
             self.dialect.claim_lock()
         );
-        let claim = self
+        let leased = self
             .lease(&mut tx, &next, request, lease, |q| {
                 q.bind(request.image.clone())
                     .bind(request.version.clone())
@@ -136,7 +155,7 @@ impl Store {
             })
             .await?;
         tx.commit().await?;
-        Ok(claim)
+        Ok(leased.map(|(claim, experiment)| self.tell_running(claim, experiment)))
     }
 
     /// Starts a run outside the queue: an experiment of one job, already leased to the caller,
@@ -163,11 +182,12 @@ impl Store {
             image: None,
             commands: false,
         };
-        let claim = self
+        let (claim, _) = self
             .lease(&mut tx, "$6", &caller, lease, |q| q.bind(jobs[0].0))
             .await?
             .ok_or_else(|| StoreError::Corrupt("the run's new job could not be leased".into()))?;
         tx.commit().await?;
+        let claim = self.tell_running(claim, experiment_id);
         Ok(RunStarted {
             experiment_id,
             job_id: claim.job_id,
@@ -180,9 +200,21 @@ impl Store {
         })
     }
 
-    /// Leases the job `pick` selects to `request`'s worker and opens its execution; a job that
-    /// runs a command, or a run, gets a token for its attempt. `pick` is SQL for the job's id:
-    /// `$5` in it is the queued state, and `bind` binds its own parameters from `$6` on.
+    /// Tells the listeners that a job was leased, once its lease is committed.
+    fn tell_running(&self, claim: Claim, experiment: ExperimentId) -> Claim {
+        self.changes.publish(Change::Job {
+            job: claim.job_id,
+            experiment,
+            state: JobState::Running,
+            execution: Some(claim.execution_id),
+        });
+        claim
+    }
+
+    /// Leases the job `pick` selects to `request`'s worker and opens its execution, with the
+    /// job's experiment; a job that runs a command, or a run, gets a token for its attempt.
+    /// `pick` is SQL for the job's id: `$5` in it is the queued state, and `bind` binds its own
+    /// parameters from `$6` on.
     async fn lease(
         &self,
         tx: &mut sqlx::Transaction<'static, sqlx::Any>,
@@ -190,7 +222,7 @@ impl Store {
         request: &ClaimRequest,
         lease: Duration,
         bind: impl for<'q> FnOnce(AnyQuery<'q>) -> AnyQuery<'q>,
-    ) -> Result<Option<Claim>> {
+    ) -> Result<Option<(Claim, ExperimentId)>> {
         let now = now_ms();
         let claim_sql = format!(
             "UPDATE jobs SET state = $4, attempt = attempt + 1, worker = $1, \
@@ -214,6 +246,7 @@ impl Store {
         let secret = (command.is_some() || row.try_get::<i64, _>("external")? != 0)
             .then(|| new_secret(ATTEMPT_PREFIX));
         let job_id: i64 = row.try_get("id")?;
+        let experiment_id: i64 = row.try_get("experiment_id")?;
         let attempt: i64 = row.try_get("attempt")?;
         let execution_id: i64 = sqlx::query(
             "INSERT INTO executions (job_id, experiment_id, attempt, state, worker, version, \
@@ -221,7 +254,7 @@ impl Store {
              VALUES ($1, $2, $3, $11, $4, $5, $6, $7, $8, $9, $10, $12) RETURNING id",
         )
         .bind(job_id)
-        .bind(row.try_get::<i64, _>("experiment_id")?)
+        .bind(experiment_id)
         .bind(attempt)
         .bind(&request.worker)
         .bind(&request.version)
@@ -235,7 +268,7 @@ impl Store {
         .fetch_one(&mut **tx)
         .await?
         .try_get("id")?;
-        Ok(Some(Claim {
+        let claim = Claim {
             job_id: JobId(job_id),
             attempt: attempt as u32,
             execution_id: ExecutionId(execution_id),
@@ -243,7 +276,8 @@ impl Store {
             lease_seconds: lease.as_secs_f64(),
             command,
             token: secret.map(Token::new),
-        }))
+        };
+        Ok(Some((claim, ExperimentId(experiment_id))))
     }
 
     fn fenced(job: JobId, attempt: u32) -> StoreError {
@@ -272,14 +306,15 @@ impl Store {
         Ok(row.try_get::<i64, _>("cancel_requested")? != 0)
     }
 
-    /// The execution of the attempt that holds a live lease on the job.
+    /// The execution of the attempt that holds a live lease on the job, and its experiment.
     pub(super) async fn leased_execution(
         conn: &mut sqlx::AnyConnection,
         job: JobId,
         attempt: u32,
-    ) -> Result<ExecutionId> {
-        sqlx::query(
-            "SELECT e.id FROM jobs j JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
+    ) -> Result<(ExecutionId, ExperimentId)> {
+        let row = sqlx::query(
+            "SELECT e.id, e.experiment_id FROM jobs j \
+             JOIN executions e ON e.job_id = j.id AND e.attempt = j.attempt \
              WHERE j.id = $1 AND j.attempt = $2 AND j.state = $4 AND j.lease_until >= $3",
         )
         .bind(job.0)
@@ -288,10 +323,11 @@ impl Store {
         .bind(JobState::Running.as_str())
         .fetch_optional(&mut *conn)
         .await?
-        .ok_or_else(|| Self::fenced(job, attempt))?
-        .try_get("id")
-        .map(ExecutionId)
-        .map_err(StoreError::from)
+        .ok_or_else(|| Self::fenced(job, attempt))?;
+        Ok((
+            ExecutionId(row.try_get("id")?),
+            ExperimentId(row.try_get("experiment_id")?),
+        ))
     }
 
     /// Ends an attempt.
@@ -304,7 +340,7 @@ impl Store {
         };
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        let execution = Self::leased_execution(&mut tx, job, finish.attempt).await?;
+        let (execution, experiment) = Self::leased_execution(&mut tx, job, finish.attempt).await?;
         if finish.outcome == Outcome::Released {
             let external: i64 = sqlx::query("SELECT external FROM jobs WHERE id = $1")
                 .bind(job.0)
@@ -336,6 +372,12 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
+        self.changes.publish(Change::Job {
+            job,
+            experiment,
+            state: job_state,
+            execution: Some(execution),
+        });
         self.job(job).await
     }
 }
