@@ -310,7 +310,7 @@ mod tests {
 
     #[test]
     fn malformed_filters_name_what_is_wrong() {
-        let err = |key: &str, value: &str| MetricFilter::from_pair(key, value).unwrap_err();
+        let err = |key: &str, value: &str| MetricFilter::from_pair(key, value).expect_err(key);
         assert!(err("metric.x", "").contains("no comparison"));
         assert!(err("metric.x>", "big").contains("`big` is not a finite number"));
         assert!(err("metric.x>", "inf").contains("not a finite number"));
@@ -331,9 +331,13 @@ mod tests {
         );
         assert!(
             SortKey::parse("colour")
-                .unwrap_err()
+                .expect_err("not a key")
                 .contains("cannot sort by `colour`")
         );
-        assert!(SortKey::parse("metric.").unwrap_err().contains("no series"));
+        assert!(
+            SortKey::parse("metric.")
+                .expect_err("no name")
+                .contains("no series")
+        );
     }
 }
