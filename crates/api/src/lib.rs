@@ -175,7 +175,7 @@ mod report;
 
 pub use report::{
     Band, CHART_BUCKETS, Cell, Chart, ChartStyle, Column, Format, Row, SummaryTable, TableRequest,
-    group_label,
+    group_label, mean_and_spread,
 };
 
 /// Comma-separated setting paths (`group_by=a,b`); empty yields none.

@@ -206,6 +206,32 @@ pub fn group_label(key: &Map<String, Value>) -> String {
         .join(", ")
 }
 
+/// A mean and its spread (a std, a standard error) with one precision, as a reader compares
+/// them: the spread rounded to two significant digits and the mean to the same decimal place
+/// (`86.0` and `7.1`, `0.050` and `0.071`, `1234` and `56`). Without a spread (0, or not a
+/// number) the mean keeps four significant digits.
+pub fn mean_and_spread(mean: f64, spread: f64) -> (String, String) {
+    let places = |magnitude: i32| (-magnitude).max(0) as usize;
+    if !(spread.is_finite() && spread > 0.0) || !mean.is_finite() {
+        let magnitude = if mean == 0.0 || !mean.is_finite() {
+            0
+        } else {
+            mean.abs().log10().floor() as i32
+        };
+        let decimals = places(magnitude - 3);
+        return (format!("{mean:.decimals$}"), format!("{:.decimals$}", 0.0));
+    }
+    // The place of the spread's second significant digit, and both rounded to it.
+    let place = spread.log10().floor() as i32 - 1;
+    let unit = 10f64.powi(place);
+    let round = |v: f64| (v / unit).round() * unit;
+    let decimals = places(place);
+    (
+        format!("{:.decimals$}", round(mean)),
+        format!("{:.decimals$}", round(spread)),
+    )
+}
+
 /// A column of a summary table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Column {
@@ -269,6 +295,22 @@ mod tests {
             "agent.cost_limit=none, env=POCanon16-v0, seq=4, SA(4)"
         );
         assert_eq!(group_label(&Map::new()), "all");
+    }
+
+    #[test]
+    fn a_mean_and_its_spread_share_one_precision() {
+        let pair = |m: f64, s: f64| {
+            let (m, s) = mean_and_spread(m, s);
+            format!("{m} ± {s}")
+        };
+        assert_eq!(pair(86.0, 7.071), "86.0 ± 7.1");
+        assert_eq!(pair(0.05, 0.07071), "0.050 ± 0.071");
+        assert_eq!(pair(6.01, 0.7823), "6.01 ± 0.78");
+        assert_eq!(pair(1234.4, 56.2), "1234 ± 56");
+        assert_eq!(pair(-12345.0, 1234.0), "-12300 ± 1200");
+        assert_eq!(pair(3.14159, 0.0), "3.142 ± 0.000");
+        assert_eq!(pair(250.0, f64::NAN), "250.0 ± 0.0");
+        assert_eq!(pair(0.0, 0.0), "0.000 ± 0.000");
     }
 
     #[test]

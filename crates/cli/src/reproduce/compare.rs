@@ -34,13 +34,8 @@ impl Stat {
 
 impl fmt::Display for Stat {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{} ± {} (n={})",
-            figure(self.mean),
-            figure(self.std),
-            self.n
-        )
+        let (mean, std) = polab_api::mean_and_spread(self.mean, self.std);
+        write!(f, "{mean} ± {std} (n={})", self.n)
     }
 }
 
@@ -592,7 +587,8 @@ impl Report<'_> {
             let _ = write!(md, "| {} | {n} |", g.label);
             for key in &keys {
                 let cell = g.cells.get(*key).map_or("-".to_owned(), |s| {
-                    format!("{} ± {}", figure(s.mean), figure(s.std))
+                    let (mean, std) = polab_api::mean_and_spread(s.mean, s.std);
+                    format!("{mean} ± {std}")
                 });
                 let _ = write!(md, " {cell} |");
             }

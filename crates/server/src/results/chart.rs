@@ -161,9 +161,18 @@ impl Figure {
         let ((x0, x1), (y0, y1)) = self.bounds();
         let pad = if self.log_y { 0.0 } else { (y1 - y0) * 0.05 };
         let (y0, y1) = (y0 - pad, y1 + pad);
+        let legend = self.legend();
         let mut svg = String::new();
         {
-            let root = SVGBackend::with_string(&mut svg, (800, 480)).into_drawing_area();
+            let size = (WIDTH, PLOT_HEIGHT + legend.height());
+            let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+            root.fill(&WHITE)
+                .map_err(|e| format!("drawing the chart: {e}"))?;
+            let (plot, below) = root.split_vertically(PLOT_HEIGHT);
+            legend
+                .draw(&below)
+                .map_err(|e| format!("drawing the legend: {e}"))?;
+            let root = plot;
             match (self.log_x, self.log_y) {
                 (false, false) => self.draw(&root, x0..x1, y0..y1),
                 (true, false) => self.draw(&root, (x0..x1).log_scale(), y0..y1),
@@ -189,7 +198,6 @@ impl Figure {
         X::CoordDescType: ValueFormatter<f64>,
         Y::CoordDescType: ValueFormatter<f64>,
     {
-        root.fill(&WHITE)?;
         let mut builder = ChartBuilder::on(root);
         builder
             .margin(12)
@@ -205,6 +213,8 @@ impl Figure {
             .y_desc(&self.y_label)
             .x_label_formatter(&tick)
             .y_label_formatter(&tick)
+            .label_style(("sans-serif", 14))
+            .axis_desc_style(("sans-serif", 15))
             .bold_line_style(RGBColor(225, 225, 225))
             .light_line_style(WHITE)
             .draw()?;
@@ -223,37 +233,37 @@ impl Figure {
                     color.mix(0.2).filled(),
                 )))?;
             }
-            chart
-                .draw_series(LineSeries::new(
-                    line.x.iter().copied().zip(line.y.iter().copied()),
-                    color.stroke_width(2),
-                ))?
-                .label(&line.label)
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 20, y)], color.stroke_width(2))
-                });
+            chart.draw_series(LineSeries::new(
+                line.x.iter().copied().zip(line.y.iter().copied()),
+                color.stroke_width(2),
+            ))?;
         }
         let ((x0, x1), _) = self.bounds();
         for &d in &self.limits {
-            chart
-                .draw_series(DashedLineSeries::new(
-                    [(x0, d), (x1, d)],
-                    6,
-                    4,
-                    BLACK.stroke_width(1),
-                ))?
-                .label(format!("cost limit {}", latex::number(d)))
-                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK));
-        }
-        if !self.lines.is_empty() {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.85))
-                .border_style(RGBColor(180, 180, 180))
-                .label_font(("sans-serif", 13))
-                .draw()?;
+            chart.draw_series(DashedLineSeries::new(
+                [(x0, d), (x1, d)],
+                6,
+                4,
+                BLACK.stroke_width(1),
+            ))?;
         }
         Ok(())
+    }
+
+    /// The legend: each line's label, then each cost limit's.
+    fn legend(&self) -> Legend {
+        let lines = self
+            .lines
+            .iter()
+            .enumerate()
+            .map(|(k, line)| (line.label.clone(), palette(k), false));
+        let limits = self
+            .limits
+            .iter()
+            .map(|d| (format!("cost limit {}", latex::number(*d)), BLACK, true));
+        Legend {
+            entries: lines.chain(limits).collect(),
+        }
     }
 
     /// The chart as a standalone pgfplots figure with its data inline.
@@ -354,6 +364,69 @@ impl Figure {
 }
 
 /// An axis tick's label: at most four decimals, no trailing zeros (1000, not 1000.0).
+/// The SVG's width, and the height of its plot; the legend goes below the plot, so that it
+/// never covers a line, in as many columns as its longest label leaves room for.
+const WIDTH: u32 = 800;
+const PLOT_HEIGHT: u32 = 480;
+const LEGEND_ROW: u32 = 22;
+const LEGEND_FONT: u32 = 14;
+
+/// The entries of a chart's legend: label, colour, dashed.
+struct Legend {
+    entries: Vec<(String, RGBColor, bool)>,
+}
+
+impl Legend {
+    /// A column's width: the longest label at about 0.6 em a character, after its sample line.
+    fn column_width(&self) -> u32 {
+        let longest = self
+            .entries
+            .iter()
+            .map(|(label, ..)| label.chars().count() as u32)
+            .max()
+            .unwrap_or(0);
+        (longest * LEGEND_FONT * 6 / 10 + 48).min(WIDTH - 24)
+    }
+
+    fn columns(&self) -> u32 {
+        ((WIDTH - 24) / self.column_width()).max(1)
+    }
+
+    fn height(&self) -> u32 {
+        match self.entries.len() as u32 {
+            0 => 0,
+            n => n.div_ceil(self.columns()) * LEGEND_ROW + 12,
+        }
+    }
+
+    fn draw(
+        &self,
+        area: &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>,
+    ) -> Result<(), DrawingAreaErrorKind<<SVGBackend<'static> as DrawingBackend>::ErrorType>> {
+        let (width, columns) = (self.column_width() as i32, self.columns() as i32);
+        for (k, (label, color, dashed)) in self.entries.iter().enumerate() {
+            let (column, row) = (k as i32 % columns, k as i32 / columns);
+            let (x, y) = (12 + column * width, 4 + row * LEGEND_ROW as i32);
+            let mid = y + LEGEND_ROW as i32 / 2;
+            if *dashed {
+                area.draw(&PathElement::new([(x, mid), (x + 8, mid)], color))?;
+                area.draw(&PathElement::new([(x + 14, mid), (x + 24, mid)], color))?;
+            } else {
+                area.draw(&PathElement::new(
+                    [(x, mid), (x + 24, mid)],
+                    color.stroke_width(2),
+                ))?;
+            }
+            area.draw(&Text::new(
+                label.as_str(),
+                (x + 32, mid - LEGEND_FONT as i32 / 2 - 1),
+                ("sans-serif", LEGEND_FONT),
+            ))?;
+        }
+        Ok(())
+    }
+}
+
 fn tick(v: &f64) -> String {
     let rounded = (v * 1e4).round() / 1e4;
     if rounded.abs() >= 1e6 {

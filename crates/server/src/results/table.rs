@@ -176,16 +176,6 @@ pub fn summary_table(
     })
 }
 
-/// A figure as a table shows it: three significant digits or so.
-fn figure(v: f64) -> String {
-    match v.abs() {
-        a if a >= 100.0 => format!("{v:.0}"),
-        a if a >= 10.0 => format!("{v:.1}"),
-        a if a >= 1.0 => format!("{v:.2}"),
-        _ => format!("{v:.3}"),
-    }
-}
-
 /// The table as a standalone booktabs table.
 pub fn tex(table: &SummaryTable) -> String {
     let mut body = format!(
@@ -205,7 +195,8 @@ pub fn tex(table: &SummaryTable) -> String {
                         .relative
                         .filter(|_| !row.baseline)
                         .map_or(String::new(), |r| format!(" ({r:+.1}\\%)"));
-                    format!("${} \\pm {}${relative}", figure(m), figure(s))
+                    let (m, s) = polab_api::mean_and_spread(m, s);
+                    format!("${m} \\pm {s}${relative}")
                 }
                 _ => "--".to_owned(),
             });
@@ -395,9 +386,9 @@ mod tests {
         let table = summary_table(&request, vec!["a_b".into()], groups).expect("a table");
         let tex = tex(&table);
         assert!(tex.contains("\\usepackage{booktabs}") && tex.contains("\\toprule"));
-        assert!(tex.contains("a\\_b=x\\% & $10.0 \\pm 0.000$ & --"), "{tex}");
+        assert!(tex.contains("a\\_b=x\\% & $10.00 \\pm 0.00$ & --"), "{tex}");
         assert!(
-            tex.contains("a\\_b=y\\&z & $15.0 \\pm 0.000$ (+50.0\\%)"),
+            tex.contains("a\\_b=y\\&z & $15.00 \\pm 0.00$ (+50.0\\%)"),
             "{tex}"
         );
         let csv = csv(&table).expect("writes");
