@@ -17,6 +17,7 @@ use polab_envs::{Env, RandomController, Registry, Window, rollout};
 use rand::SeedableRng;
 
 mod ingest;
+mod results;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -24,6 +25,9 @@ pub enum BenchCommand {
     Agents(AgentsArgs),
     /// Metric points the server ingests per second, and the time to read a long series back.
     Ingest(ingest::IngestArgs),
+    /// The results service at scale: thousands of executions with long series, searched,
+    /// sorted, aggregated and tabulated over HTTP.
+    Results(results::ResultsArgs),
     /// The memory a replay buffer filled by random actions takes, against the windows it
     /// stands for.
     Replay(ReplayArgs),
@@ -86,6 +90,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Agents(args) => agents(args),
         BenchCommand::Ingest(args) => ingest::run(args),
+        BenchCommand::Results(args) => results::run(args),
         BenchCommand::Replay(args) => replay(args),
     }
 }

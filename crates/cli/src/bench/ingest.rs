@@ -35,14 +35,14 @@ pub struct IngestArgs {
 const READS: usize = 5;
 
 /// The times of [`READS`] runs of one request, in milliseconds.
-struct Timing {
+pub(super) struct Timing {
     median: f64,
     min: f64,
 }
 
 impl Timing {
     /// `DATABASE: WHAT over HTTP in M ms (median of 5; min N ms)`, the minimum only `with_min`.
-    fn print(&self, database: &str, what: &str, with_min: bool) {
+    pub(super) fn print(&self, database: &str, what: &str, with_min: bool) {
         let min = if with_min {
             format!("; min {:.1} ms", self.min)
         } else {
@@ -57,7 +57,7 @@ impl Timing {
 
 /// Times [`READS`] runs of `request` (the time to its answer only); an answer that `complete`
 /// refuses is the error `short`.
-async fn time_reads<T, E, F>(
+pub(super) async fn time_reads<T, E, F>(
     mut request: impl FnMut() -> F,
     complete: impl Fn(&T) -> bool,
     short: &str,
@@ -206,7 +206,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
     })
 }
 
-fn tempfile_dir() -> anyhow::Result<PathBuf> {
+pub(super) fn tempfile_dir() -> anyhow::Result<PathBuf> {
     let dir = std::env::temp_dir().join(format!("polab-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     Ok(dir)
