@@ -124,6 +124,32 @@ def test_a_filter_the_server_refuses_raises_with_its_message(server, seeded):
         client.executions(limit=5000)
 
 
+def test_executions_filter_sort_and_carry_figures_of_their_results(server, seeded):
+    client = polab.Client(server.url)
+    experiment = seeded["experiment"]["id"]
+    # Final test return: -100 seed, less 50 under the cost limit of 20.
+    best = client.executions(
+        experiment=experiment,
+        sort="-metric.final/test/return",
+        columns=["final/test/return", "max(test/cost)", "mean(test/return,1)"],
+    )
+    figures = [e["metrics"]["final/test/return"] for e in best["items"]]
+    assert figures == [-98.0, -148.0, -198.0, -248.0]
+    assert {e["metrics"]["max(test/cost)"] for e in best["items"]} == {11.0}
+    assert [e["metrics"]["mean(test/return,1)"] for e in best["items"]] == [-99, -149, -199, -249]
+    kept = client.executions(
+        experiment=experiment, where=["final/test/return>=-148", "test/cost=11"]
+    )
+    assert kept["total"] == 2
+    assert client.executions(experiment=experiment, where=["final/test/return<-300"])["total"] == 0
+    frame = client.executions_frame(
+        experiment=experiment, sort="metric.final/test/return", columns=["final/test/return"]
+    )
+    assert frame["final/test/return"].tolist() == [-248.0, -198.0, -148.0, -98.0]
+    with pytest.raises(polab.BadRequest, match="`lots` is not a finite number"):
+        client.executions(where=["final/test/return>lots"])
+
+
 def test_errors_carry_the_status_and_the_servers_message(server, seeded):
     with pytest.raises(polab.NotFound) as missing:
         polab.Client(server.url).execution(999999)
@@ -189,7 +215,7 @@ def test_the_summary_table_comes_as_json_latex_csv_and_a_frame(server, seeded):
     assert means == pytest.approx([-198.0, -148.0])
     latex = client.table_text("tex", experiment=experiment)
     assert "\\toprule" in latex
-    assert "agent.cost\\_limit=20 & $-198 \\pm 70.7$" in latex
+    assert "agent.cost\\_limit=20 & $-198 \\pm 71$" in latex
     csv = client.table_text("csv", experiment=experiment)
     assert csv.startswith("group,executions,baseline,test/return mean")
     frame = client.table_frame(experiment=experiment)

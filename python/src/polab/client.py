@@ -44,7 +44,12 @@ class Filters(TypedDict, total=False):
     """The filters, sort and page of every read over executions (``GET /api/executions``).
 
     ``params`` filters by hyperparameter: ``{"agent.cost_limit": 20}`` is
-    ``param.agent.cost_limit=20``; each value is sent as JSON.
+    ``param.agent.cost_limit=20``; each value is sent as JSON. ``where`` filters by results:
+    ``["final/test/return>100", "max(test/cost)<=25"]``, each ``SPEC OP NUMBER`` with SPEC a
+    series' last value (``NAME``), ``max(NAME)``, ``min(NAME)``, ``mean(NAME)`` or
+    ``mean(NAME,K)`` (its last K points) and OP one of ``< <= > >= = !=``. ``sort`` takes a SPEC
+    too, as ``metric.SPEC`` (``sort="-metric.final/test/return"``), and ``columns`` lists SPECs
+    whose figures each execution of the list then carries in its ``metrics``.
     """
 
     id: int
@@ -54,7 +59,9 @@ class Filters(TypedDict, total=False):
     state: ExecutionState
     tag: str
     params: Mapping[str, Any]
+    where: Sequence[str]
     sort: str
+    columns: Sequence[str]
     limit: int
     offset: int
 
@@ -70,6 +77,13 @@ def _filter_query(filters: Filters) -> Query:
         if key == "params":
             params = cast(Mapping[str, Any], value)
             query += [(f"param.{path}", json.dumps(v)) for path, v in params.items()]
+        elif key == "where":
+            # A query pair splits at its first `=`; the server reads the text back whole.
+            for condition in cast(Sequence[str], value):
+                name, _, number = f"metric.{condition}".partition("=")
+                query.append((name, number))
+        elif key == "columns":
+            query += [("column", spec) for spec in cast(Sequence[str], value)]
         else:
             query.append((key, _value(value)))
     return query
@@ -176,8 +190,13 @@ class Client:
         return cast(Page, self._json("GET", "/api/executions", query=query))
 
     def executions_frame(self, **filters: Unpack[Filters]) -> pd.DataFrame:
-        """:meth:`executions`' page as a DataFrame, one row per execution."""
-        return _frame(self.executions(**filters)["items"])
+        """:meth:`executions`' page as a DataFrame, one row per execution, with a column for
+        each of ``columns``' figures."""
+        rows = [
+            {**{k: v for k, v in e.items() if k != "metrics"}, **e.get("metrics", {})}
+            for e in self.executions(**filters)["items"]
+        ]
+        return _frame(rows)
 
     def execution(self, execution_id: int) -> ExecutionDetail:
         """One execution with its resolved configuration and its series' names and lengths."""

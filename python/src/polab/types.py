@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, TypedDict
+from typing import Any, Literal, NotRequired, TypedDict
 
 ExecutionState = Literal["running", "succeeded", "failed", "lost", "released", "cancelled"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -62,6 +62,8 @@ class Execution(TypedDict):
     started_at: int
     ended_at: int | None
     error: str | None
+    metrics: NotRequired[dict[str, float | None]]
+    """The figures of the list's ``columns``, by spec (absent without ``columns``)."""
 
 
 class SeriesInfo(TypedDict):
