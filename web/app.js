@@ -12,6 +12,9 @@ const CHART_BUCKETS = 500;
 const REFRESH_MS = 1000;
 // Waits before reconnecting a dropped stream, longer after each failure in a row.
 const RECONNECT_MS = [1000, 2000, 5000, 10_000, 30_000];
+// The server sends a keep-alive every 15 s: a stream silent for this long has dropped without
+// its connection telling (a laptop asleep, a network switched), and is opened again.
+const STREAM_SILENCE_MS = 40_000;
 // The stream outlives the last view that followed it by this much, so that the next view reuses
 // it instead of reconnecting.
 const STREAM_LINGER_MS = 5000;
@@ -350,23 +353,28 @@ const select = (name, values, chosen) => el('select', { name }, options(values, 
  * selects, keeping its choice, else `chosen`, else the first of `preferred` they hold. */
 async function listMetrics(metricSelect, filter, chosen, preferred, signal) {
   const names = await api(`/api/metrics?${new URLSearchParams(filter)}`, signal);
-  const pick =
-    metricSelect.value || chosen || preferred.find((name) => names.includes(name)) || '';
+  const pick = metricSelect.value || chosen || preferred.find((name) => names.includes(name)) || '';
   const choices = [...new Set([...names, pick].filter(Boolean))].sort();
   metricSelect.replaceChildren(...options([['', '—'], ...choices.map((n) => [n, n])], pick));
 }
 
-/** The fields that make a metric spec (contract section 1: `NAME`, `max(NAME)`, `min(NAME)`,
- * `mean(NAME)`, `mean(NAME,K)`), starting from the spec `chosen`. */
-function specPicker(chosen) {
-  const [, figure, name, k] = chosen.match(/^(max|min|mean)\((.+?)(?:,(\d+))?\)$/) ?? [
+/** A metric spec's parts (contract section 1: `NAME`, `max(NAME)`, `min(NAME)`, `mean(NAME)`,
+ * `mean(NAME,K)`): its figure (one of FIGURES), its series and K. */
+function parseSpec(spec) {
+  const [, figure, series, k] = spec.match(/^(max|min|mean)\((.+?)(?:,(\d+))?\)$/) ?? [
     null,
     'last',
-    chosen,
+    spec,
     null,
   ];
+  return { figure: k == null ? figure : 'mean_last', series, k };
+}
+
+/** The fields that make a metric spec, starting from the spec `chosen`. */
+function specPicker(chosen) {
+  const { figure, series: name, k } = parseSpec(chosen);
   const names = select('series', [['', 'loading…']], '');
-  const figures = select('figure', FIGURES, k == null ? figure : 'mean_last');
+  const figures = select('figure', FIGURES, figure);
   const count = el('input', {
     name: 'k',
     type: 'number',
@@ -393,9 +401,6 @@ function specPicker(chosen) {
     },
   };
 }
-
-/** The series a metric spec reads. */
-const specSeries = (spec) => spec.match(/^(?:max|min|mean)\((.+?)(?:,\d+)?\)$/)?.[1] ?? spec;
 
 // ---- Sign-in: servers that protect reads answer 401 without a token (contract section 3).
 
@@ -464,6 +469,7 @@ const stream = {
   lastId: null,
   /** Aborts the open stream. */
   reading: null,
+  /** Closes the stream a while after the last follower left. */
   linger: null,
 };
 
@@ -506,6 +512,18 @@ async function readStream(signal) {
   }
 }
 
+/** The next chunk of `reader`, or a failure (the stream cancelled) after `ms` of silence. */
+function readWithin(reader, ms) {
+  let timer;
+  const silence = new Promise((_, reject) => {
+    timer = setTimeout(() => {
+      reader.cancel();
+      reject(new Error('the stream went silent'));
+    }, ms);
+  });
+  return Promise.race([reader.read(), silence]).finally(() => clearTimeout(timer));
+}
+
 /** Parses server-sent events from `body` and dispatches them, until it ends. */
 async function readEvents(body) {
   const reader = body.pipeThrough(new TextDecoderStream()).getReader();
@@ -514,7 +532,7 @@ async function readEvents(body) {
   let data = [];
   let id = null;
   for (;;) {
-    const { value, done } = await reader.read();
+    const { value, done } = await readWithin(reader, STREAM_SILENCE_MS);
     if (done) return;
     buffer += value;
     const lines = buffer.split(/\r?\n/);
@@ -715,7 +733,10 @@ function liveChart(query, { caption, id, height, yLabel }, signal, wants) {
       series.push({ label: line.label, stroke: colour, width: 2, show });
       if (perGroup === 3) {
         const edge = { stroke: 'transparent', width: 0, show, points: { show: false } };
-        series.push({ ...edge, label: `${line.label} low` }, { ...edge, label: `${line.label} high` });
+        series.push(
+          { ...edge, label: `${line.label} low` },
+          { ...edge, label: `${line.label} high` },
+        );
         bands.push({ series: [series.length - 1, series.length - 2], fill: `${colour}2e` });
       }
     });
@@ -810,8 +831,7 @@ function liveChart(query, { caption, id, height, yLabel }, signal, wants) {
 
 /** The order of a setting's values on an axis: numbers, strings, booleans, the rest, none. */
 function compareSettings(a, b) {
-  const rank = (v) =>
-    v === null ? 4 : { number: 0, string: 1, boolean: 2 }[typeof v] ?? 3;
+  const rank = (v) => (v === null ? 4 : ({ number: 0, string: 1, boolean: 2 }[typeof v] ?? 3));
   return (
     rank(a) - rank(b) ||
     (typeof a === 'number' ? a - b : settingValue(a).localeCompare(settingValue(b)))
@@ -822,7 +842,8 @@ function compareSettings(a, b) {
 function roundTicks(lo, hi, log) {
   if (log) {
     const ticks = [];
-    for (let e = Math.ceil(Math.log10(lo)); e <= Math.floor(Math.log10(hi)); e++) ticks.push(10 ** e);
+    for (let e = Math.ceil(Math.log10(lo)); e <= Math.floor(Math.log10(hi)); e++)
+      ticks.push(10 ** e);
     return ticks.length ? ticks : [lo, hi];
   }
   if (hi === lo) return [lo];
@@ -888,12 +909,18 @@ function figureColour(f) {
 function parallelCoordinates(executions, paths, spec) {
   const figureOf = (x) => x.metrics?.[spec] ?? null;
   const figures = executions.map(figureOf).filter((v) => v != null);
-  const axes = paths.map((p) => settingAxis(p, executions.map((x) => x.params[p] ?? null)));
+  const axes = paths.map((p) =>
+    settingAxis(
+      p,
+      executions.map((x) => x.params[p] ?? null),
+    ),
+  );
   const metricAxis = figures.length ? numberAxis(spec, figures, false) : null;
   if (metricAxis) axes.push(metricAxis);
   const [width, height] = [Math.max(640, 170 * axes.length), 440];
   const [top, bottom, left, right] = [56, height - 28, 110, width - 110];
-  const xOf = (i) => (axes.length === 1 ? (left + right) / 2 : left + (i * (right - left)) / (axes.length - 1));
+  const xOf = (i) =>
+    axes.length === 1 ? (left + right) / 2 : left + (i * (right - left)) / (axes.length - 1);
   const yOf = (position) => bottom - position * (bottom - top);
 
   const ordered = [...executions].sort(
@@ -922,7 +949,13 @@ function parallelCoordinates(executions, paths, spec) {
       'g',
       { class: isMetric ? 'axis figure' : 'axis' },
       isMetric
-        ? svgEl('rect', { x: x - 4, y: top, width: 8, height: bottom - top, fill: 'url(#figure-scale)' })
+        ? svgEl('rect', {
+            x: x - 4,
+            y: top,
+            width: 8,
+            height: bottom - top,
+            fill: 'url(#figure-scale)',
+          })
         : svgEl('line', { x1: x, x2: x, y1: top, y2: bottom }),
       svgEl('text', { class: 'label', x, y: top - 24, 'text-anchor': 'middle' }, a.label),
       a.ticks.map(([position, text]) =>
@@ -1111,7 +1144,7 @@ async function executionsView(root, query, signal) {
     'form',
     { class: 'filter', id: 'columns' },
     picker.inputs,
-    el('div', { class: 'buttons' }, el('button', { type: 'submit' }, 'Add a column')),
+    el('div', { class: 'buttons' }, el('button', { type: 'submit' }, 'Add a result column')),
   );
   addColumn.addEventListener('submit', (event) => {
     event.preventDefault();
@@ -1204,11 +1237,7 @@ async function executionsView(root, query, signal) {
   };
   const numeric = ['id', 'experiment_id', 'seed', 'attempt'];
   const td = (x, key) =>
-    el(
-      'td',
-      { dataset: { col: key }, class: numeric.includes(key) ? 'num' : null },
-      cell(x, key),
-    );
+    el('td', { dataset: { col: key }, class: numeric.includes(key) ? 'num' : null }, cell(x, key));
   const row = (x) =>
     el(
       'tr',
@@ -1339,14 +1368,16 @@ async function executionView(root, id, signal) {
     const x = await api(`/api/executions/${encodeURIComponent(id)}`, signal);
     executionId = x.id;
     title.textContent = `Execution ${x.id}`;
-    const params = settings(x.params, (path, v) =>
-      hashFor('executions', { [`param.${path}`]: v }),
-    );
+    const params = settings(x.params, (path, v) => hashFor('executions', { [`param.${path}`]: v }));
     fields.replaceChildren(
       ...[
         [
           'Experiment',
-          el('a', { href: hashFor('executions', { experiment: x.experiment_id }) }, x.experiment_id),
+          el(
+            'a',
+            { href: hashFor('executions', { experiment: x.experiment_id }) },
+            x.experiment_id,
+          ),
         ],
         ['Job', x.job_id],
         ['Attempt', x.attempt],
@@ -1437,7 +1468,13 @@ const filterInput = (pairs) =>
 function followFilterMetrics(form, metricSelect, chosen, preferred, problem, signal) {
   const list = async () => {
     try {
-      await listMetrics(metricSelect, parsePairs(form.elements.filter.value), chosen, preferred, signal);
+      await listMetrics(
+        metricSelect,
+        parsePairs(form.elements.filter.value),
+        chosen,
+        preferred,
+        signal,
+      );
     } catch (e) {
       if (!signal.aborted) showProblem(problem, `Could not list the metrics: ${e.message}`);
     }
@@ -1623,7 +1660,7 @@ async function gridView(root, query, signal) {
         : el('p', { class: 'empty' }, 'These executions share every setting: no grid to draw.'),
     );
   };
-  const series = specSeries(metric);
+  const { series } = parseSpec(metric);
   const filterQuery = new URLSearchParams(filter);
   const wants = (type, change) =>
     concerns(filterQuery, change) && (type === 'job' || change.names?.includes(series));

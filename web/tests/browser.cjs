@@ -274,9 +274,7 @@ async function main() {
     const comparison = `metric.${METRIC}>${threshold}`;
     const above = await api(`/api/executions?${new URLSearchParams([[comparison, '']])}`);
     await page.fill('#filter input[name=params]', comparison);
-    await loads(page, `the filter ${comparison}`, () =>
-      page.click('#filter button[type=submit]'),
-    );
+    await loads(page, `the filter ${comparison}`, () => page.click('#filter button[type=submit]'));
     const total2 = await page.textContent('#total');
     check(
       total2.trim() === `${above.total} execution${above.total === 1 ? '' : 's'}`,
@@ -448,7 +446,10 @@ async function main() {
       }
     }
     check(grid, 'the seed data needs an experiment whose settings vary');
-    await open(page, `#/grid?${new URLSearchParams({ experiment: grid.experiment, metric: METRIC })}`);
+    await open(
+      page,
+      `#/grid?${new URLSearchParams({ experiment: grid.experiment, metric: METRIC })}`,
+    );
     const lines = await page.$$eval('svg#parallel a.execution', (as) =>
       as.map((a) => Number(a.dataset.id)).sort((p, q) => p - q),
     );
@@ -457,7 +458,9 @@ async function main() {
       JSON.stringify(lines) === JSON.stringify(gridIds),
       `the grid of experiment ${grid.experiment} draws lines of ${lines}, it has ${gridIds}`,
     );
-    const axes = await page.$$eval('svg#parallel g.axis .label', (ls) => ls.map((l) => l.textContent));
+    const axes = await page.$$eval('svg#parallel g.axis .label', (ls) =>
+      ls.map((l) => l.textContent),
+    );
     check(
       JSON.stringify([...axes].sort()) === JSON.stringify([...grid.paths, METRIC].sort()),
       `the grid's axes are ${axes}, the varying settings ${grid.paths} and ${METRIC}`,
@@ -510,7 +513,10 @@ async function liveChart(page, env) {
         events: [],
       });
     await batch(0);
-    await open(page, `#/compare?${new URLSearchParams({ experiment: experiment.id, metric: METRIC })}`);
+    await open(
+      page,
+      `#/compare?${new URLSearchParams({ experiment: experiment.id, metric: METRIC })}`,
+    );
     await page.evaluate(() => {
       window.notReloaded = true;
     });
