@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 
 use polab_api::{ExecutionId, ExperimentId, JobId, JobState};
 use serde::Serialize;
-use tokio::sync::broadcast;
+use tokio::sync::{broadcast, watch};
 
 /// How many of the latest changes a reconnecting listener can get back.
 const KEPT: usize = 4096;
@@ -94,6 +94,8 @@ struct Inner {
     run: u64,
     sender: broadcast::Sender<Numbered>,
     kept: Mutex<Kept>,
+    /// Set when the server stops: listeners end, so that no open stream holds it up.
+    closed: watch::Sender<bool>,
 }
 
 impl Default for Changes {
@@ -106,6 +108,7 @@ impl Default for Changes {
                     latest: 0,
                     recent: VecDeque::with_capacity(KEPT),
                 }),
+                closed: watch::channel(false).0,
             }),
         }
     }
@@ -155,6 +158,18 @@ impl Changes {
     /// The id of change `seq` in the stream: `RUN-SEQ`.
     pub fn id(&self, seq: u64) -> String {
         format!("{}-{seq}", self.inner.run)
+    }
+
+    /// Ends every listener's stream, now and from now on: the server is stopping.
+    pub fn close(&self) {
+        self.inner.closed.send_replace(true);
+    }
+
+    /// Completes once [`close`](Self::close) has been called.
+    pub async fn closed(&self) {
+        let mut closed = self.inner.closed.subscribe();
+        // The sender lives as long as `self`: waiting cannot fail.
+        let _ = closed.wait_for(|c| *c).await;
     }
 
     /// How many listeners there are now.
@@ -245,6 +260,18 @@ mod tests {
             .missed
             .expect("all kept");
         assert_eq!(kept.len(), KEPT);
+    }
+
+    #[tokio::test]
+    async fn closing_ends_the_wait_of_every_listener() {
+        let changes = Changes::default();
+        let waiting = tokio::spawn({
+            let changes = changes.clone();
+            async move { changes.closed().await }
+        });
+        changes.close();
+        waiting.await.expect("ended");
+        changes.closed().await;
     }
 
     #[test]

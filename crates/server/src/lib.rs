@@ -132,6 +132,13 @@ pub async fn serve(
             }
         }
     });
+    let changes = state.store.changes().clone();
+    // Open event streams would hold a graceful shutdown up for as long as their clients
+    // listen: they end once it begins.
+    let shutdown = async move {
+        shutdown.await;
+        changes.close();
+    };
     let served = axum::serve(listener, router(state))
         .with_graceful_shutdown(shutdown)
         .await;

@@ -264,8 +264,18 @@ async fn latex_figures_and_tables_compile_with_pdflatex() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_web_pages_work_in_headless_chromium() {
-    let (s, _db) = server(Dialect::Sqlite, Settings::default()).await;
+    // Reads protected, so that the page signs in; the admin token lets the script act as a
+    // worker for its live chart too.
+    let settings = Settings {
+        protect_reads: true,
+        ..Settings::default()
+    };
+    let (s, _db) = server(Dialect::Sqlite, settings).await;
     seed_results(&s).await;
+    let token = polab_server::create_token(&s.store, polab_api::Role::Admin, "browser")
+        .await
+        .expect("a token")
+        .token;
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let node_path = std::env::var("POLAB_NODE_PATH")
         .map(PathBuf::from)
@@ -276,6 +286,7 @@ async fn the_web_pages_work_in_headless_chromium() {
         Command::new("node")
             .arg(script)
             .env("POLAB_URL", url)
+            .env("POLAB_TOKEN", token.expose())
             .env("NODE_PATH", node_path)
             .output()
             .expect("node runs (scripts/test installs playwright-core and Chromium)")
@@ -289,4 +300,5 @@ async fn the_web_pages_work_in_headless_chromium() {
     );
     assert!(out.status.success(), "the browser test failed:\n{report}");
     assert!(report.contains("ok:"), "{report}");
+    println!("{report}");
 }

@@ -329,3 +329,19 @@ async fn the_stream_is_a_read_that_a_protected_server_refuses_without_a_token() 
         .expect("an answer");
     assert_eq!(anonymous.status(), StatusCode::UNAUTHORIZED);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stopping_server_ends_its_streams_rather_than_wait_for_their_clients() {
+    let (s, _db) = server(Dialect::Sqlite, Settings::default()).await;
+    let mut events = Events::open(&s, None).await;
+    assert_eq!(events.next().await.0, "reset");
+    s.shutdown
+        .send(())
+        .expect("the server listens for its shutdown");
+    let stopped = tokio::time::timeout(Duration::from_secs(10), s.task)
+        .await
+        .expect("the server stops with a stream open");
+    stopped.expect("the task ends").expect("it served");
+    let end = tokio::time::timeout(Duration::from_secs(10), events.response.chunk()).await;
+    assert!(matches!(end, Ok(Ok(None))), "the stream ends: {end:?}");
+}

@@ -131,6 +131,21 @@ pub fn router(state: AppState) -> Router {
                 include_str!("../../../../web/style.css"),
             ),
         )
+        // uPlot, vendored: the page's charts (web/vendor/LICENSE-uPlot).
+        .route(
+            "/vendor/uPlot.iife.min.js",
+            page(
+                "text/javascript; charset=utf-8",
+                include_str!("../../../../web/vendor/uPlot.iife.min.js"),
+            ),
+        )
+        .route(
+            "/vendor/uPlot.min.css",
+            page(
+                "text/css; charset=utf-8",
+                include_str!("../../../../web/vendor/uPlot.min.css"),
+            ),
+        )
         .route(
             "/api/openapi.json",
             axum::routing::get(move || std::future::ready(Json(doc.clone()))),

@@ -32,6 +32,7 @@ pub(super) async fn stream(
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
     caller.may_read(&state)?;
     let changes = state.store.changes().clone();
+    let closing = changes.clone();
     let last_id = headers.get("last-event-id").and_then(|v| v.to_str().ok());
     let subscription = changes.subscribe(last_id);
     let first: Vec<Event> = match subscription.missed {
@@ -55,6 +56,8 @@ pub(super) async fn stream(
             Some((next, (receiver, changes)))
         },
     );
+    // A stopping server ends the stream: the client reconnects to the next one.
+    let live = live.take_until(Box::pin(async move { closing.closed().await }));
     Ok(
         Sse::new(stream::iter(first).chain(live).map(Ok)).keep_alive(
             KeepAlive::new()
