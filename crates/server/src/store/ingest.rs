@@ -3,8 +3,7 @@
 
 use std::collections::BTreeMap;
 
-use polab_api::{Batch, JobId, Point};
-use sqlx::Row;
+use polab_api::{Batch, ExecutionId, JobId, Point};
 
 use super::sql::{Arg, insert_rows};
 use super::{Result, Store, StoreError};
@@ -52,13 +51,12 @@ impl Store {
         if !fresh {
             return Ok(false);
         }
-        // A point already held (re-sent in another batch) keeps its first value, and is not
-        // returned: what follows counts each point once.
+        // A point already held (re-sent in another batch) keeps its first value.
         let stored = insert_rows(
             self.dialect,
             &mut tx,
             "INSERT INTO points (execution_id, name, idx, step, wall_time, value) VALUES ",
-            " ON CONFLICT DO NOTHING RETURNING name, idx, step, wall_time, value",
+            " ON CONFLICT DO NOTHING",
             batch
                 .points
                 .iter()
@@ -75,19 +73,12 @@ impl Store {
                 .collect(),
         )
         .await?;
-        let mut grown: BTreeMap<String, Growth> = BTreeMap::new();
-        for row in &stored {
-            let point = Point {
-                name: row.try_get("name")?,
-                idx: row.try_get("idx")?,
-                step: row.try_get("step")?,
-                wall_time: row.try_get("wall_time")?,
-                value: row.try_get("value")?,
-            };
-            match grown.get_mut(&point.name) {
+        let mut grown: BTreeMap<&str, Growth> = BTreeMap::new();
+        for point in &batch.points {
+            match grown.get_mut(point.name.as_str()) {
                 Some(growth) => growth.add(point),
                 None => {
-                    grown.insert(point.name.clone(), Growth::new(point));
+                    grown.insert(&point.name, Growth::new(point));
                 }
             }
         }
@@ -105,50 +96,22 @@ impl Store {
                  step = excluded.step, wall_time = excluded.wall_time"
             ))
             .bind(execution.0)
-            .bind(name.as_str())
+            .bind(*name)
             .bind(growth.first_idx / BLOCK * BLOCK)
             // The block's last position, which fits in an i64 even for the last block.
             .bind(growth.last.idx / BLOCK * BLOCK + (BLOCK - 1))
             .execute(&mut *tx)
             .await?;
         }
-        // Each series' summary row, grown by the new points. SET reads the row as it was.
-        insert_rows(
-            self.dialect,
-            &mut tx,
-            "INSERT INTO series (execution_id, name, n, total, lo, hi, last_idx, last_step, \
-             last_wall_time, last_value) VALUES ",
-            " ON CONFLICT (execution_id, name) DO UPDATE SET n = series.n + excluded.n, \
-             total = series.total + excluded.total, \
-             lo = CASE WHEN excluded.lo < series.lo THEN excluded.lo ELSE series.lo END, \
-             hi = CASE WHEN excluded.hi > series.hi THEN excluded.hi ELSE series.hi END, \
-             last_idx = CASE WHEN excluded.last_idx > series.last_idx \
-                 THEN excluded.last_idx ELSE series.last_idx END, \
-             last_step = CASE WHEN excluded.last_idx > series.last_idx \
-                 THEN excluded.last_step ELSE series.last_step END, \
-             last_wall_time = CASE WHEN excluded.last_idx > series.last_idx \
-                 THEN excluded.last_wall_time ELSE series.last_wall_time END, \
-             last_value = CASE WHEN excluded.last_idx > series.last_idx \
-                 THEN excluded.last_value ELSE series.last_value END",
-            grown
-                .iter()
-                .map(|(name, g)| {
-                    vec![
-                        Arg::from(execution),
-                        Arg::Text(name.clone()),
-                        Arg::Int(g.n),
-                        Arg::Real(g.total),
-                        Arg::Real(g.lo),
-                        Arg::Real(g.hi),
-                        Arg::Int(g.last.idx),
-                        Arg::Int(g.last.step),
-                        Arg::Real(g.last.wall_time),
-                        Arg::Real(g.last.value),
-                    ]
-                })
-                .collect(),
-        )
-        .await?;
+        if stored == batch.points.len() as u64 {
+            // Every point is new (as nearly always): each series' summary grows by them.
+            self.grow_series(&mut tx, execution, &grown).await?;
+        } else {
+            // Some were held already: the summaries are summed again from the blocks.
+            for name in grown.keys() {
+                Self::sum_series(&mut tx, execution, name).await?;
+            }
+        }
         insert_rows(
             self.dialect,
             &mut tx,
@@ -170,31 +133,107 @@ impl Store {
         )
         .await?;
         tx.commit().await?;
-        if !grown.is_empty() {
+        if stored > 0 {
             self.changes.publish(Change::Points {
                 job,
                 experiment,
                 execution,
-                names: grown.into_keys().collect(),
+                names: grown.into_keys().map(str::to_owned).collect(),
             });
         }
         Ok(true)
     }
+
+    /// Grows each series' summary row by points none of which it held. SET reads the row as it
+    /// was.
+    async fn grow_series(
+        &self,
+        tx: &mut sqlx::AnyConnection,
+        execution: ExecutionId,
+        grown: &BTreeMap<&str, Growth<'_>>,
+    ) -> Result<()> {
+        insert_rows(
+            self.dialect,
+            tx,
+            "INSERT INTO series (execution_id, name, n, total, lo, hi, last_idx, last_step, \
+             last_wall_time, last_value) VALUES ",
+            " ON CONFLICT (execution_id, name) DO UPDATE SET n = series.n + excluded.n, \
+             total = series.total + excluded.total, \
+             lo = CASE WHEN excluded.lo < series.lo THEN excluded.lo ELSE series.lo END, \
+             hi = CASE WHEN excluded.hi > series.hi THEN excluded.hi ELSE series.hi END, \
+             last_idx = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_idx ELSE series.last_idx END, \
+             last_step = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_step ELSE series.last_step END, \
+             last_wall_time = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_wall_time ELSE series.last_wall_time END, \
+             last_value = CASE WHEN excluded.last_idx > series.last_idx \
+                 THEN excluded.last_value ELSE series.last_value END",
+            grown
+                .iter()
+                .map(|(name, g)| {
+                    vec![
+                        Arg::from(execution),
+                        Arg::from(*name),
+                        Arg::Int(g.n),
+                        Arg::Real(g.total),
+                        Arg::Real(g.lo),
+                        Arg::Real(g.hi),
+                        Arg::Int(g.last.idx),
+                        Arg::Int(g.last.step),
+                        Arg::Real(g.last.wall_time),
+                        Arg::Real(g.last.value),
+                    ]
+                })
+                .collect(),
+        )
+        .await?;
+        Ok(())
+    }
+
+    /// Sums a series' summary row again from its blocks and its last point (as migration 0005
+    /// first did for every series).
+    async fn sum_series(
+        tx: &mut sqlx::AnyConnection,
+        execution: ExecutionId,
+        name: &str,
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO series (execution_id, name, n, total, lo, hi, last_idx, last_step, \
+             last_wall_time, last_value) \
+             SELECT b.execution_id, b.name, SUM(b.n), SUM(b.total), MIN(b.lo), MAX(b.hi), l.idx, \
+             l.step, l.wall_time, l.value FROM point_blocks b \
+             JOIN points l ON l.execution_id = b.execution_id AND l.name = b.name \
+                 AND l.idx = (SELECT MAX(q.idx) FROM points q \
+                              WHERE q.execution_id = b.execution_id AND q.name = b.name) \
+             WHERE b.execution_id = $1 AND b.name = $2 \
+             GROUP BY b.execution_id, b.name, l.idx, l.step, l.wall_time, l.value \
+             ON CONFLICT (execution_id, name) DO UPDATE SET n = excluded.n, \
+             total = excluded.total, lo = excluded.lo, hi = excluded.hi, \
+             last_idx = excluded.last_idx, last_step = excluded.last_step, \
+             last_wall_time = excluded.last_wall_time, last_value = excluded.last_value",
+        )
+        .bind(execution.0)
+        .bind(name)
+        .execute(tx)
+        .await?;
+        Ok(())
+    }
 }
 
-/// What a batch added to one series: the count, sum and extremes of its new points, the first
+/// What a batch adds to one series: the count, sum and extremes of its points, the first
 /// position and the last point.
-struct Growth {
+struct Growth<'a> {
     n: i64,
     total: f64,
     lo: f64,
     hi: f64,
     first_idx: i64,
-    last: Point,
+    last: &'a Point,
 }
 
-impl Growth {
-    fn new(point: Point) -> Self {
+impl<'a> Growth<'a> {
+    fn new(point: &'a Point) -> Self {
         Self {
             n: 1,
             total: point.value,
@@ -205,7 +244,7 @@ impl Growth {
         }
     }
 
-    fn add(&mut self, point: Point) {
+    fn add(&mut self, point: &'a Point) {
         self.n += 1;
         self.total += point.value;
         self.lo = self.lo.min(point.value);

@@ -3,7 +3,7 @@
 
 use polab_api::{ExecutionId, ExperimentId, JobId};
 use sqlx::Any;
-use sqlx::any::{AnyArguments, AnyRow};
+use sqlx::any::AnyArguments;
 use sqlx::query::Query;
 
 use super::Result;
@@ -161,15 +161,15 @@ impl Sql {
 }
 
 /// Multi-row INSERTs of `rows` under `head` (`INSERT INTO t (a, b) VALUES `), `tail` after each;
-/// the rows a `RETURNING` tail returns.
+/// the rows stored.
 pub(super) async fn insert_rows(
     dialect: Dialect,
     conn: &mut sqlx::AnyConnection,
     head: &str,
     tail: &str,
     rows: Vec<Vec<Arg>>,
-) -> Result<Vec<AnyRow>> {
-    let mut returned = Vec::new();
+) -> Result<u64> {
+    let mut stored = 0;
     let mut rows = rows.into_iter().peekable();
     while rows.peek().is_some() {
         let mut sql = Sql::new(dialect, head);
@@ -180,7 +180,7 @@ pub(super) async fn insert_rows(
             sql.row(row);
         }
         sql.push(tail);
-        returned.extend(sql.query().fetch_all(&mut *conn).await?);
+        stored += sql.query().execute(&mut *conn).await?.rows_affected();
     }
-    Ok(returned)
+    Ok(stored)
 }
