@@ -1110,3 +1110,147 @@ async fn long_series_aggregate_from_blocks_each_point_counted_once() {
         }
     }
 }
+
+/// Per bucket of steps (`width` wide) over `runs` (each a list of (step, value)): the first
+/// step, the mean over runs of each run's mean there, and the extremes, from every point.
+fn exact_buckets(runs: &[Vec<(i64, f64)>], width: f64) -> Vec<(f64, f64, f64, f64, u64)> {
+    let mut buckets: BTreeMap<u64, Vec<(i64, f64, f64, f64)>> = BTreeMap::new();
+    for run in runs {
+        let mut own: BTreeMap<u64, Vec<(i64, f64)>> = BTreeMap::new();
+        for &(step, value) in run {
+            own.entry((step as f64 / width) as u64)
+                .or_default()
+                .push((step, value));
+        }
+        for (b, points) in own {
+            let mean = points.iter().map(|p| p.1).sum::<f64>() / points.len() as f64;
+            let lo = points.iter().map(|p| p.1).fold(f64::MAX, f64::min);
+            let hi = points.iter().map(|p| p.1).fold(f64::MIN, f64::max);
+            buckets
+                .entry(b)
+                .or_default()
+                .push((points[0].0, mean, lo, hi));
+        }
+    }
+    buckets
+        .into_values()
+        .map(|runs| {
+            let first = runs.iter().map(|r| r.0).min().expect("a run") as f64;
+            let mean = runs.iter().map(|r| r.1).sum::<f64>() / runs.len() as f64;
+            let lo = runs.iter().map(|r| r.2).fold(f64::MAX, f64::min);
+            let hi = runs.iter().map(|r| r.3).fold(f64::MIN, f64::max);
+            (first, mean, lo, hi, runs.len() as u64)
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn charts_of_long_series_read_their_sketches_and_match_the_points() {
+    use polab_api::{Aggregation, XAxis};
+    for dialect in DIALECTS {
+        let (s, _db) = server(dialect, Settings::default()).await;
+        submit(
+            &s,
+            json!({"name": "sketched", "seeds": [1, 2, 3], "config": {"env": "A"}}),
+        )
+        .await;
+        let mut runs = Vec::new();
+        while let Some(claim) = next_claim(&s, "a").await {
+            let seed = claim.config["seed"].as_i64().expect("a seed");
+            // Two long series and a short one (charted from its points), of slowly changing
+            // values, in overlapping batches whose re-sent points carry other values.
+            let points = if seed == 3 { 800 } else { 6000 };
+            let value = |i: i64| (i as f64 / 100.0).sin() * seed as f64 + i as f64 / 1000.0;
+            let step = |i: i64| 5 * i + seed;
+            for (seq, start) in (0..points).step_by(900).enumerate() {
+                let batch = Batch {
+                    attempt: claim.attempt,
+                    seq: seq as i64,
+                    points: (start..(start + 1000).min(points))
+                        .map(|i| Point {
+                            name: "episode/return".into(),
+                            idx: i,
+                            step: step(i),
+                            wall_time: i as f64,
+                            value: if i < start + 100 && start > 0 {
+                                1e6
+                            } else {
+                                value(i)
+                            },
+                        })
+                        .collect(),
+                    events: vec![],
+                };
+                s.worker.upload(claim.job_id, &batch).await.expect("upload");
+            }
+            runs.push((0..points).map(|i| (step(i), value(i))).collect::<Vec<_>>());
+        }
+        let end = runs.iter().flatten().map(|p| p.0).max().expect("points");
+        let chart = |buckets| Aggregation {
+            metric: "episode/return".into(),
+            x: XAxis::Step,
+            group_by: Some(vec![]),
+            buckets: Some(buckets),
+        };
+        let all = ExecutionFilter::default();
+        for buckets in [500, 37] {
+            let got = &s
+                .anonymous
+                .aggregate(&all, &chart(buckets))
+                .await
+                .expect("aggregate")[0];
+            let expected = exact_buckets(&runs, end as f64 * 1.000001 / buckets as f64);
+            assert_eq!(got.x.len(), expected.len(), "{dialect:?} {buckets}");
+            let mut shared = 0;
+            for (k, (first, mean, lo, hi, n)) in expected.into_iter().enumerate() {
+                let at = format!("{dialect:?}, {buckets} buckets, bucket {k}");
+                assert_eq!(got.count[k], n, "{at}");
+                // A cell straddling two buckets is shared between them: within a cell's
+                // change of value (at most 32 steps here) of what the points give.
+                assert!(
+                    (got.mean[k] - mean).abs() < 0.05,
+                    "{at}: {} vs {mean}",
+                    got.mean[k]
+                );
+                assert!(
+                    (got.x[k] - first).abs() <= 32.0,
+                    "{at}: {} vs {first}",
+                    got.x[k]
+                );
+                // Its extremes count in each: never inside the points' (to a float's rounding),
+                // and beyond them by at most a cell's change (6.4 points of slope under 0.031).
+                let (below, above) = (lo - got.min[k], got.max[k] - hi);
+                assert!(
+                    (-1e-9..0.2).contains(&below),
+                    "{at}: min {} vs {lo}",
+                    got.min[k]
+                );
+                assert!(
+                    (-1e-9..0.2).contains(&above),
+                    "{at}: max {} vs {hi}",
+                    got.max[k]
+                );
+                shared += usize::from(below > 1e-6 || above > 1e-6);
+            }
+            assert!(
+                shared > 0,
+                "{dialect:?} {buckets}: the sketches, not the points, drew it"
+            );
+        }
+        // Buckets narrower than a cell: the points decide, as for short series.
+        let fine = &s
+            .anonymous
+            .aggregate(&all, &chart(5000))
+            .await
+            .expect("aggregate")[0];
+        let expected = exact_buckets(&runs, end as f64 * 1.000001 / 5000.0);
+        assert_eq!(fine.x.len(), expected.len());
+        assert!(
+            fine.mean
+                .iter()
+                .zip(&expected)
+                .all(|(m, e)| (m - e.1).abs() < 1e-9),
+            "{dialect:?}"
+        );
+    }
+}

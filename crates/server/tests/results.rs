@@ -154,7 +154,7 @@ async fn charts_tables_and_metrics_over_http_on_both_stores() {
             .await
             .expect("tex");
         assert!(tex.contains("agent.cost\\_limit=10 & $10"), "{tex}");
-        assert!(tex.contains("\\pm 0.707$ (+88.5\\%)"), "{tex}");
+        assert!(tex.contains("106.50 \\pm 0.71$ (+88.5\\%)"), "{tex}");
 
         let none = get(&s, "/api/chart?metric=no/such&env=POCanon16-v0").await;
         assert_eq!(

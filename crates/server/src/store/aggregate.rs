@@ -1,5 +1,6 @@
-//! Aggregation in the database: a metric's mean, std and extremes per group and x, and the
-//! per-execution figures of summary tables.
+//! Aggregation: a metric's mean, std and extremes per group and x, in the database, or over
+//! the sketches of long series (bucketed here); and the per-execution figures of summary
+//! tables.
 
 use std::collections::BTreeMap;
 
@@ -7,6 +8,7 @@ use polab_api::ExecutionFilter;
 use serde_json::{Map, Value};
 use sqlx::Row;
 
+use super::sketch::{Cell, Sketch};
 use super::sql::Sql;
 use super::{Result, Store, StoreError, json};
 
@@ -23,6 +25,39 @@ pub struct GroupFigures {
 /// blocks of an execution on average: a block then lands in the bucket where it starts, so a
 /// point sits at most one block, a quarter of a bucket or less, from its own bucket.
 const BLOCKS_PER_BUCKET: i64 = 4;
+
+/// One execution's share of one bucket: the (partial) counts and sums of the cells in it, their
+/// extremes and the first step there.
+#[derive(Debug, Clone, Copy)]
+struct Bucket {
+    n: f64,
+    total: f64,
+    lo: f64,
+    hi: f64,
+    first: i64,
+}
+
+impl Default for Bucket {
+    fn default() -> Self {
+        Self {
+            n: 0.0,
+            total: 0.0,
+            lo: f64::INFINITY,
+            hi: f64::NEG_INFINITY,
+            first: i64::MAX,
+        }
+    }
+}
+
+impl Bucket {
+    fn add(&mut self, cell: &Cell, share: f64, first: i64) {
+        self.n += share * cell.n;
+        self.total += share * cell.total;
+        self.lo = self.lo.min(cell.lo);
+        self.hi = self.hi.max(cell.hi);
+        self.first = self.first.min(first);
+    }
+}
 
 /// The order of groups: by their values path by path, numbers by value (5 before 10), null
 /// first.
@@ -65,6 +100,14 @@ impl Store {
             Some(paths) => paths.clone(),
             None => self.varying_settings(filter).await?,
         };
+        if let (XAxis::Step, Some(buckets @ 1..)) = (aggregation.x, aggregation.buckets) {
+            if let Some(groups) = self
+                .aggregate_sketched(filter, &group_by, &aggregation.metric, buckets)
+                .await?
+            {
+                return Ok(groups);
+            }
+        }
         let mut sql = self.grouped_selection(filter, &group_by);
         let use_blocks = match aggregation.buckets {
             None => false,
@@ -158,6 +201,130 @@ impl Store {
         }
         groups.sort_by(|a, b| key_order(&a.key, &b.key));
         Ok(groups)
+    }
+
+    /// The aggregation of `metric` over steps in `buckets` buckets from the sketches of the
+    /// long series (and the points of the short ones), bucketed here (see [`super::sketch`]);
+    /// `None` when no selected execution's series is sketched, or when a sketch's cells are
+    /// wider than a bucket.
+    async fn aggregate_sketched(
+        &self,
+        filter: &ExecutionFilter,
+        group_by: &[String],
+        metric: &str,
+        buckets: u64,
+    ) -> Result<Option<Vec<polab_api::GroupSeries>>> {
+        let mut sql = self.grouped_selection(filter, group_by);
+        sql.push(
+            " SELECT sel.grp AS grp, sel.eid AS eid, k.width AS width, k.cells AS cells \
+             FROM sel JOIN series_sketches k ON k.execution_id = sel.eid WHERE k.name = ",
+        )
+        .bind(metric);
+        let mut runs: BTreeMap<(String, i64), Vec<Cell>> = BTreeMap::new();
+        let mut widest = 0;
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let sketch =
+                Sketch::decode(row.try_get("width")?, &row.try_get::<Vec<u8>, _>("cells")?)?;
+            widest = widest.max(sketch.width);
+            runs.insert(
+                (row.try_get("grp")?, row.try_get("eid")?),
+                sketch.cells.into_iter().flatten().collect(),
+            );
+        }
+        if runs.is_empty() {
+            return Ok(None);
+        }
+        let mut sql = self.grouped_selection(filter, group_by);
+        sql.push(
+            " SELECT sel.grp AS grp, sel.eid AS eid, p.step AS step, p.value AS value \
+             FROM sel JOIN points p ON p.execution_id = sel.eid WHERE p.name = ",
+        )
+        .bind(metric)
+        .push(
+            " AND NOT EXISTS (SELECT 1 FROM series_sketches k \
+             WHERE k.execution_id = sel.eid AND k.name = p.name)",
+        );
+        for row in sql.query().fetch_all(&self.pool).await? {
+            let step = row.try_get::<i64, _>("step")?.max(0);
+            let value: f64 = row.try_get("value")?;
+            runs.entry((row.try_get("grp")?, row.try_get("eid")?))
+                .or_default()
+                .push(Cell {
+                    n: 1.0,
+                    total: value,
+                    lo: value,
+                    hi: value,
+                    first: step,
+                    last: step,
+                });
+        }
+        // Equal buckets over [0, max step], as the database's path makes them.
+        let end = runs.values().flatten().map(|c| c.last).max().unwrap_or(0);
+        let width = if end > 0 {
+            end as f64 * 1.000001 / buckets as f64
+        } else {
+            1.0
+        };
+        if widest as f64 > width {
+            return Ok(None);
+        }
+        // Per group and bucket: each execution's mean there, with the extremes and first step.
+        let mut groups: BTreeMap<String, BTreeMap<u64, Vec<Bucket>>> = BTreeMap::new();
+        for ((grp, _), cells) in runs {
+            let mut run: BTreeMap<u64, Bucket> = BTreeMap::new();
+            for cell in cells {
+                let (b0, b1) = (
+                    (cell.first as f64 / width) as u64,
+                    (cell.last as f64 / width) as u64,
+                );
+                let span = (cell.last - cell.first) as f64;
+                for b in b0..=b1 {
+                    let from = (b as f64 * width).max(cell.first as f64);
+                    let to = ((b + 1) as f64 * width).min(cell.last as f64);
+                    let share = if b0 == b1 {
+                        1.0
+                    } else {
+                        ((to - from) / span).max(0.0)
+                    };
+                    run.entry(b)
+                        .or_default()
+                        .add(&cell, share, from.ceil() as i64);
+                }
+            }
+            let group = groups.entry(grp).or_default();
+            for (b, bucket) in run.into_iter().filter(|(_, b)| b.n > 0.0) {
+                group.entry(b).or_default().push(bucket);
+            }
+        }
+        let mut series = Vec::with_capacity(groups.len());
+        for (grp, buckets) in groups {
+            let mut g = polab_api::GroupSeries {
+                key: group_key(group_by, &grp)?,
+                ..Default::default()
+            };
+            for runs in buckets.into_values() {
+                let n = runs.len() as f64;
+                let means: Vec<f64> = runs.iter().map(|r| r.total / r.n).collect();
+                let mean = means.iter().sum::<f64>() / n;
+                let var = if runs.len() > 1 {
+                    means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / (n - 1.0)
+                } else {
+                    0.0
+                };
+                g.x.push(runs.iter().map(|r| r.first).min().unwrap_or(0) as f64);
+                g.mean.push(mean);
+                g.std.push(var.sqrt());
+                g.min
+                    .push(runs.iter().map(|r| r.lo).fold(f64::INFINITY, f64::min));
+                g.max
+                    .push(runs.iter().map(|r| r.hi).fold(f64::NEG_INFINITY, f64::max));
+                g.count.push(runs.len() as u64);
+                g.executions = g.executions.max(runs.len() as u64);
+            }
+            series.push(g);
+        }
+        series.sort_by(|a, b| key_order(&a.key, &b.key));
+        Ok(Some(series))
     }
 
     /// `WITH sel AS (...)`: the filtered executions (`eid`) with their group's key (`grp`), a

@@ -5,7 +5,10 @@ use std::collections::BTreeMap;
 
 use polab_api::{Batch, ExecutionId, JobId, Point};
 
-use super::sql::{Arg, insert_rows};
+use sqlx::Row;
+
+use super::sketch::{SKETCH_FROM, Sketch};
+use super::sql::{Arg, Sql, insert_rows};
 use super::{Result, Store, StoreError};
 use crate::changes::Change;
 
@@ -103,7 +106,8 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
-        if stored == batch.points.len() as u64 {
+        let all_new = stored == batch.points.len() as u64;
+        if all_new {
             // Every point is new (as nearly always): each series' summary grows by them.
             self.grow_series(&mut tx, execution, &grown).await?;
         } else {
@@ -112,6 +116,8 @@ impl Store {
                 Self::sum_series(&mut tx, execution, name).await?;
             }
         }
+        self.sketch_long_series(&mut tx, execution, batch, &grown, all_new)
+            .await?;
         insert_rows(
             self.dialect,
             &mut tx,
@@ -187,6 +193,111 @@ impl Store {
                 })
                 .collect(),
         )
+        .await?;
+        Ok(())
+    }
+
+    /// Keeps the sketch of each long series that the batch grew: grown by the batch's points
+    /// when all of them were new, else (and for a series that has just grown long) made from
+    /// every point it holds.
+    async fn sketch_long_series(
+        &self,
+        tx: &mut sqlx::AnyConnection,
+        execution: ExecutionId,
+        batch: &Batch,
+        grown: &BTreeMap<&str, Growth<'_>>,
+        all_new: bool,
+    ) -> Result<()> {
+        let mut sql = Sql::new(
+            self.dialect,
+            "SELECT s.name AS name, k.width AS width, k.cells AS cells FROM series s \
+             LEFT JOIN series_sketches k ON k.execution_id = s.execution_id AND k.name = s.name \
+             WHERE s.execution_id = ",
+        );
+        sql.bind(execution)
+            .push(" AND s.n >= ")
+            .bind(SKETCH_FROM)
+            .push(" AND s.name IN (");
+        for (k, name) in grown.keys().enumerate() {
+            if k > 0 {
+                sql.push(", ");
+            }
+            sql.bind(*name);
+        }
+        sql.push(")");
+        for row in sql.query().fetch_all(&mut *tx).await? {
+            let name: String = row.try_get("name")?;
+            let sketch = match row.try_get::<Option<i64>, _>("width")? {
+                Some(width) if all_new => {
+                    let mut sketch = Sketch::decode(width, &row.try_get::<Vec<u8>, _>("cells")?)?;
+                    for p in batch.points.iter().filter(|p| p.name == name) {
+                        sketch.add(p.step, p.value);
+                    }
+                    sketch
+                }
+                _ => Self::sketch_of_points(tx, execution, &name).await?,
+            };
+            Self::store_sketch(tx, execution, &name, &sketch).await?;
+        }
+        Ok(())
+    }
+
+    /// Sketches the long series that have no sketch (those stored before sketches were kept);
+    /// how many.
+    pub(super) async fn sketch_unsketched(&self) -> Result<u64> {
+        let series = sqlx::query(
+            "SELECT s.execution_id AS execution_id, s.name AS name FROM series s \
+             WHERE s.n >= $1 AND NOT EXISTS (SELECT 1 FROM series_sketches k \
+                 WHERE k.execution_id = s.execution_id AND k.name = s.name)",
+        )
+        .bind(SKETCH_FROM)
+        .fetch_all(&self.pool)
+        .await?;
+        for row in &series {
+            let execution = ExecutionId(row.try_get("execution_id")?);
+            let name: String = row.try_get("name")?;
+            let mut tx = self.pool.begin().await?;
+            let sketch = Self::sketch_of_points(&mut tx, execution, &name).await?;
+            Self::store_sketch(&mut tx, execution, &name, &sketch).await?;
+            tx.commit().await?;
+        }
+        Ok(series.len() as u64)
+    }
+
+    async fn sketch_of_points(
+        tx: &mut sqlx::AnyConnection,
+        execution: ExecutionId,
+        name: &str,
+    ) -> Result<Sketch> {
+        let mut sketch = Sketch::default();
+        for row in
+            sqlx::query("SELECT step, value FROM points WHERE execution_id = $1 AND name = $2")
+                .bind(execution.0)
+                .bind(name)
+                .fetch_all(&mut *tx)
+                .await?
+        {
+            sketch.add(row.try_get("step")?, row.try_get("value")?);
+        }
+        Ok(sketch)
+    }
+
+    async fn store_sketch(
+        tx: &mut sqlx::AnyConnection,
+        execution: ExecutionId,
+        name: &str,
+        sketch: &Sketch,
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO series_sketches (execution_id, name, width, cells) \
+             VALUES ($1, $2, $3, $4) ON CONFLICT (execution_id, name) \
+             DO UPDATE SET width = excluded.width, cells = excluded.cells",
+        )
+        .bind(execution.0)
+        .bind(name)
+        .bind(sketch.width)
+        .bind(sketch.encode())
+        .execute(tx)
         .await?;
         Ok(())
     }

@@ -27,6 +27,7 @@ mod experiments;
 mod ingest;
 mod queries;
 mod queue;
+mod sketch;
 mod sql;
 mod tokens;
 
@@ -152,6 +153,13 @@ impl Store {
             Dialect::Sqlite => sqlx::migrate!("../../migrations/sqlite").run(&store.pool),
         }
         .await?;
+        let sketched = store.sketch_unsketched().await?;
+        if sketched > 0 {
+            tracing::info!(
+                sketched,
+                "sketched the long series stored before sketches were kept"
+            );
+        }
         Ok(store)
     }
 
