@@ -8,10 +8,10 @@ each with 19 more settings p01..p19 (one value each), a series `episode_return` 
 names them `episode/return`, `final/test/return` and `final/test/cost`; it gets its runs as the
 jobs of one `command` experiment (grid p00 x seeds), claimed, fed one batch and finished over its
 REST API; MLflow and FastTrackML get theirs through MlflowClient (`create_run`, `log_batch`,
-`set_terminated`). MLflow logs points a few thousand a second, so its runs carry the first
-MLFLOW_POINTS points of the series (100 unless told, all POINTS with --mlflow-points 0): the
-searches read only the final figures, and the history fetch of query 5b says how many points it
-moved.
+`set_terminated`), four runs at a time everywhere. Loading is timed and printed, but it is not the
+point: at 1000 runs of 1000 points MLflow takes some 5 minutes of the whole run's 10 (2 cores).
+For larger runs, --mlflow-points gives MLflow's runs only the first MLFLOW_POINTS points of the
+series: the searches read only the final figures, and query 5b checks whatever series it holds.
 
 Each query is the median (and the fastest) of 5 timed calls over HTTP after an untimed one, in
 ms, each answer checked against the known order (a wrong answer stops the benchmark):
@@ -23,15 +23,21 @@ ms, each answer checked against the known order (a wrong answer stops the benchm
    timed);
 5. the aggregated chart of the episode return: polab's `/api/aggregate` (500 buckets) over every
    group (5a) and over group 3 (5b) and its summary `/api/table` by group (5c), computed in its
-   store; MLflow and FastTrackML aggregate nothing, so 5b times what their user does instead: find
-   the 100 runs of group 3 and fetch their series (get-history-bulk-interval, 500 steps a run,
-   where the server has it; else get_metric_history run by run), timed once when one fetch takes
-   over 10 s.
+   store. MLflow and FastTrackML aggregate nothing, so 5b times what their user does instead: a
+   search for the 100 runs of group 3, then their series in the fewest requests the server
+   offers (MLflow: get-history-bulk-interval, 500 steps a run; FastTrackML: its get-histories,
+   every point as Arrow, the request of fasttrackml's FasttrackmlClient.get_metric_histories,
+   which does not import beside MLflow 3; else get_metric_history run by run). A call that takes
+   over 10 s is timed once.
 
-Usage, from a virtualenv with mlflow, httpx and fasttrackml's `fml` binary:
+FastTrackML 0.6.0 cuts the last base64 group off the page token of offset 50 (`{"offset":50`)
+and then refuses it: query 4 passes it the token it meant, and the table marks that with `*`.
+
+Usage, from a virtualenv with mlflow (and its pyarrow), httpx, fasttrackml's `fml` binary and
+polab's package (pip install ./python: bench/python_ingest.py, whose helpers this uses, imports it):
 
     python bench/results_trackers.py --polab-bin target/release/polab [--runs 1000] [--points 1000]
-        [--mlflow-points 100] [--trackers polab,fasttrackml,mlflow]
+        [--mlflow-points 1000] [--trackers polab,fasttrackml,mlflow]
 """
 
 from __future__ import annotations
@@ -112,8 +118,9 @@ class Cell:
     def __str__(self) -> str:
         if not self.times:
             return self.note
-        text = f"{statistics.median(self.times):.1f} ({min(self.times):.1f}){self.mark}"
-        return text if len(self.times) > 1 else f"{text}, once"
+        if len(self.times) == 1:
+            return f"{self.times[0]:.0f}, once{self.mark}"
+        return f"{statistics.median(self.times):.1f} ({min(self.times):.1f}){self.mark}"
 
 
 @dataclass
@@ -227,9 +234,8 @@ def polab_queries(client: httpx.Client, data: Data) -> dict[str, Cell]:
 
         cells[query] = timed(lambda p=params: polab_call(client, "GET", "/api/executions", params=p), check)
 
-    def chart(groups: list[int]) -> Callable[[dict[str, Any]], None]:
-        def check(answer: dict[str, Any]) -> None:
-            series = answer["groups"] if isinstance(answer, dict) else answer
+    def chart(groups: list[int]) -> Callable[[list[dict[str, Any]]], None]:
+        def check(series: list[dict[str, Any]]) -> None:
             assert sorted(int(s["key"]["p00"]) for s in series) == groups, [s["key"] for s in series]
             for s in series:
                 g = int(s["key"]["p00"])
@@ -455,7 +461,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=1000, help="runs, a multiple of 10 (10 groups)")
     parser.add_argument("--points", type=int, default=1000, help="points of each run's series")
     parser.add_argument(
-        "--mlflow-points", type=int, default=100, help="points of each series in MLflow (0: as many as --points)"
+        "--mlflow-points", type=int, default=0, help="points of each series in MLflow (0, the default: --points)"
     )
     parser.add_argument(
         "--trackers", default=",".join(TRACKERS), help="a comma-separated subset of " + ",".join(TRACKERS)
@@ -474,7 +480,7 @@ def main() -> None:
     data = Data([(g, s) for s in range(args.runs // GROUPS) for g in range(GROUPS)], args.points)
 
     versions = {
-        "polab": version([args.polab_bin, "--version"]) if args.polab_bin else "",
+        "polab": f"{version([args.polab_bin, '--version'])} ({args.polab_bin})" if args.polab_bin else "",
         "fasttrackml": version([fml_binary(), "--version"]),
         "mlflow": mlflow.__version__,
     }

@@ -212,7 +212,7 @@ pub fn group_label(key: &Map<String, Value>) -> String {
 /// number) the mean keeps four significant digits.
 pub fn mean_and_spread(mean: f64, spread: f64) -> (String, String) {
     let places = |magnitude: i32| (-magnitude).max(0) as usize;
-    if !(spread.is_finite() && spread > 0.0) || !mean.is_finite() {
+    if !(spread.is_finite() && spread > 0.0 && mean.is_finite()) {
         let magnitude = if mean == 0.0 || !mean.is_finite() {
             0
         } else {
@@ -308,7 +308,7 @@ mod tests {
         assert_eq!(pair(6.01, 0.7823), "6.01 ± 0.78");
         assert_eq!(pair(1234.4, 56.2), "1234 ± 56");
         assert_eq!(pair(-12345.0, 1234.0), "-12300 ± 1200");
-        assert_eq!(pair(3.14159, 0.0), "3.142 ± 0.000");
+        assert_eq!(pair(1.23456, 0.0), "1.235 ± 0.000");
         assert_eq!(pair(250.0, f64::NAN), "250.0 ± 0.0");
         assert_eq!(pair(0.0, 0.0), "0.000 ± 0.000");
     }

@@ -21,8 +21,9 @@ use crate::platform::{runtime, start_server};
 /// `polab bench results`.
 #[derive(Debug, clap::Args)]
 pub struct ResultsArgs {
-    /// The store to measure; a fresh SQLite file in a temporary directory when absent. Use an
-    /// empty database: the benchmark submits its own experiment.
+    /// The store to measure; a fresh SQLite file in a temporary directory when absent. An
+    /// empty database is filled; one that this benchmark filled before, at the same sizes, is
+    /// measured again as it is.
     #[arg(long)]
     database_url: Option<String>,
     /// Executions (a multiple of 10: ten groups of seeds).
@@ -52,7 +53,7 @@ fn final_cost(seed: i64) -> f64 {
 
 pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.executions >= GROUPS && args.executions % GROUPS == 0 && args.points > 0,
+        args.executions >= GROUPS && args.executions.is_multiple_of(GROUPS) && args.points > 0,
         "--executions must be a positive multiple of {GROUPS}, --points positive"
     );
     let dir = tempfile_dir()?;
@@ -63,14 +64,28 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = Store::connect(&url).await?;
         let database = store.dialect().name();
-        let started = Instant::now();
-        let seeds = load(&store, &args).await?;
-        println!(
-            "{database}: {} executions x {} points of {SERIES} (20 settings each) stored in {:.1} s",
-            args.executions,
-            args.points,
-            started.elapsed().as_secs_f64()
-        );
+        let name = format!("results benchmark: {} x {}", args.executions, args.points);
+        let seeds = args.executions / GROUPS;
+        let held = store.experiments().await?;
+        match held.as_slice() {
+            [] => {
+                let started = Instant::now();
+                load(&store, &args, &name).await?;
+                println!(
+                    "{database}: {} executions x {} points of {SERIES} (20 settings each) stored in {:.1} s",
+                    args.executions,
+                    args.points,
+                    started.elapsed().as_secs_f64()
+                );
+            }
+            [x] if x.name == name && x.jobs.succeeded == args.executions as u64 => {
+                println!("{database}: measuring the {name} stored before");
+            }
+            _ => anyhow::bail!(
+                "the database holds other experiments: use an empty one, or one this benchmark \
+                 filled at these sizes"
+            ),
+        }
 
         let (_stop_tx, stop) = watch::channel(false);
         let (addr, _server) =
@@ -189,16 +204,15 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
 }
 
 /// Stores the executions: one experiment whose grid is the group (`p00`) by seeds, every job
-/// claimed, its points ingested batch by batch as a worker sends them, and finished. The number
-/// of seeds.
-async fn load(store: &Store, args: &ResultsArgs) -> anyhow::Result<usize> {
+/// claimed, its points ingested batch by batch as a worker sends them, and finished.
+async fn load(store: &Store, args: &ResultsArgs, name: &str) -> anyhow::Result<()> {
     let seeds = args.executions / GROUPS;
     let mut config = json!({"env": "POCanon16-v0"});
     for k in 1..=FIXED_SETTINGS {
         config[format!("p{k:02}")] = json!(k as f64 * 0.5);
     }
     let spec = serde_json::from_value(json!({
-        "name": "results benchmark", "command": ["true"], "config": config,
+        "name": name, "command": ["true"], "config": config,
         "grid": {"p00": (0..GROUPS).collect::<Vec<_>>()},
         "seeds": (0..seeds).collect::<Vec<_>>(),
     }))?;
@@ -249,5 +263,5 @@ async fn load(store: &Store, args: &ResultsArgs) -> anyhow::Result<usize> {
         };
         store.finish(claim.job_id, &finish).await?;
     }
-    Ok(seeds)
+    Ok(())
 }

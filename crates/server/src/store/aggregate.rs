@@ -100,13 +100,12 @@ impl Store {
             Some(paths) => paths.clone(),
             None => self.varying_settings(filter).await?,
         };
-        if let (XAxis::Step, Some(buckets @ 1..)) = (aggregation.x, aggregation.buckets) {
-            if let Some(groups) = self
+        if let (XAxis::Step, Some(buckets @ 1..)) = (aggregation.x, aggregation.buckets)
+            && let Some(groups) = self
                 .aggregate_sketched(filter, &group_by, &aggregation.metric, buckets)
                 .await?
-            {
-                return Ok(groups);
-            }
+        {
+            return Ok(groups);
         }
         let mut sql = self.grouped_selection(filter, &group_by);
         let use_blocks = match aggregation.buckets {
@@ -235,15 +234,18 @@ impl Store {
             return Ok(None);
         }
         let mut sql = self.grouped_selection(filter, group_by);
+        // The executions without a sketch first, then their points: SQLite takes a CROSS JOIN's
+        // tables in the order written, rather than scan every point of the store.
         sql.push(
-            " SELECT sel.grp AS grp, sel.eid AS eid, p.step AS step, p.value AS value \
-             FROM sel JOIN points p ON p.execution_id = sel.eid WHERE p.name = ",
+            ", short AS (SELECT grp, eid FROM sel WHERE NOT EXISTS (SELECT 1 \
+             FROM series_sketches k WHERE k.execution_id = sel.eid AND k.name = ",
         )
         .bind(metric)
         .push(
-            " AND NOT EXISTS (SELECT 1 FROM series_sketches k \
-             WHERE k.execution_id = sel.eid AND k.name = p.name)",
-        );
+            ")) SELECT short.grp AS grp, short.eid AS eid, p.step AS step, p.value AS value \
+             FROM short CROSS JOIN points p WHERE p.execution_id = short.eid AND p.name = ",
+        )
+        .bind(metric);
         for row in sql.query().fetch_all(&self.pool).await? {
             let step = row.try_get::<i64, _>("step")?.max(0);
             let value: f64 = row.try_get("value")?;

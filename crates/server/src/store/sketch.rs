@@ -127,7 +127,8 @@ impl Sketch {
     }
 
     pub fn decode(width: i64, bytes: &[u8]) -> Result<Self> {
-        if width < 1 || bytes.len() % CELL_BYTES != 0 || bytes.len() / CELL_BYTES > CELLS {
+        if width < 1 || !bytes.len().is_multiple_of(CELL_BYTES) || bytes.len() / CELL_BYTES > CELLS
+        {
             return Err(StoreError::Corrupt(format!(
                 "a sketch of width {width} in {} bytes",
                 bytes.len()
