@@ -188,6 +188,14 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
             &format!("{SERIES} of all in {GROUPS} groups, 500 buckets"),
             true,
         );
+        let one_group = group(3);
+        time_reads(
+            || client.aggregate(&one_group, &chart),
+            |groups| groups.len() == 1 && groups[0].count[0] == seeds as u64,
+            "a short aggregate",
+        )
+        .await?
+        .print(database, &format!("{SERIES} of one group, 500 buckets"), true);
         let table = TableRequest {
             group_by: Some(vec!["p00".into()]),
             baseline: Vec::new(),

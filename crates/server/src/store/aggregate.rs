@@ -117,6 +117,8 @@ impl Store {
             }
         };
         // `raw`: one row per point, or per block of points, with its x, count, sum and extremes.
+        // SQLite takes a CROSS JOIN's tables in the order written: the chosen executions, then
+        // their rows, rather than every row of the store probed against the choice.
         if use_blocks {
             let x = match aggregation.x {
                 XAxis::Step => "b.step",
@@ -130,7 +132,8 @@ impl Store {
                 .push(x)
                 .push(
                     " AS x, b.n AS n, b.total AS total, b.lo AS lo, b.hi AS hi \
-                       FROM point_blocks b JOIN sel ON b.execution_id = sel.eid WHERE b.name = ",
+                       FROM sel CROSS JOIN point_blocks b \
+                       WHERE b.execution_id = sel.eid AND b.name = ",
                 );
         } else {
             let x = match aggregation.x {
@@ -145,7 +148,8 @@ impl Store {
                 .push(x)
                 .push(
                     " AS x, 1 AS n, p.value AS total, p.value AS lo, p.value AS hi \
-                       FROM points p JOIN sel ON p.execution_id = sel.eid WHERE p.name = ",
+                       FROM sel CROSS JOIN points p \
+                       WHERE p.execution_id = sel.eid AND p.name = ",
                 );
         }
         sql.bind(aggregation.metric.as_str()).push(")");
@@ -216,7 +220,7 @@ impl Store {
         let mut sql = self.grouped_selection(filter, group_by);
         sql.push(
             " SELECT sel.grp AS grp, sel.eid AS eid, k.width AS width, k.cells AS cells \
-             FROM sel JOIN series_sketches k ON k.execution_id = sel.eid WHERE k.name = ",
+             FROM sel CROSS JOIN series_sketches k WHERE k.execution_id = sel.eid AND k.name = ",
         )
         .bind(metric);
         let mut runs: BTreeMap<(String, i64), Vec<Cell>> = BTreeMap::new();
@@ -234,8 +238,8 @@ impl Store {
             return Ok(None);
         }
         let mut sql = self.grouped_selection(filter, group_by);
-        // The executions without a sketch first, then their points: SQLite takes a CROSS JOIN's
-        // tables in the order written, rather than scan every point of the store.
+        // The executions without a sketch first, then their points (in that order: see
+        // `aggregate`).
         sql.push(
             ", short AS (SELECT grp, eid FROM sel WHERE NOT EXISTS (SELECT 1 \
              FROM series_sketches k WHERE k.execution_id = sel.eid AND k.name = ",
@@ -382,7 +386,7 @@ impl Store {
         names(&mut sql, "s.name", last);
         sql.push(
             " UNION ALL SELECT sel.grp, sel.eid, s.name, s.total / s.n, 0.0 \
-                  FROM sel JOIN series s ON s.execution_id = sel.eid WHERE 1 = 1",
+                  FROM sel CROSS JOIN series s WHERE s.execution_id = sel.eid",
         );
         names(&mut sql, "s.name", mean);
         sql.push(" ORDER BY 1, 2");
