@@ -1,4 +1,4 @@
--- Each long series (1024 points or more) packed into at most 1024 cells of equal width in
+-- Each long series (256 points or more) packed into at most 1024 cells of equal width in
 -- environment steps (crates/server/src/store/sketch.rs), kept up to date at ingest: a chart over
 -- many long series reads one row per series. The store sketches the long series that migrations
 -- left without one when it opens. Kept in step with migrations/postgres/ (only the byte type and

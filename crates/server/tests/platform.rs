@@ -1159,7 +1159,7 @@ async fn charts_of_long_series_read_their_sketches_and_match_the_points() {
             let seed = claim.config["seed"].as_i64().expect("a seed");
             // Two long series and a short one (charted from its points), of slowly changing
             // values, in overlapping batches whose re-sent points carry other values.
-            let points = if seed == 3 { 800 } else { 6000 };
+            let points = if seed == 3 { 200 } else { 6000 };
             let value = |i: i64| (i as f64 / 100.0).sin() * seed as f64 + i as f64 / 1000.0;
             let step = |i: i64| 5 * i + seed;
             for (seq, start) in (0..points).step_by(900).enumerate() {

@@ -16,7 +16,7 @@ use super::{Result, StoreError};
 pub(super) const CELLS: usize = 1024;
 /// A series gets a sketch once it holds this many points: shorter ones are charted from their
 /// points.
-pub(super) const SKETCH_FROM: i64 = 1024;
+pub(super) const SKETCH_FROM: i64 = 256;
 
 /// The points of one span of steps.
 #[derive(Debug, Clone, Copy, PartialEq)]
