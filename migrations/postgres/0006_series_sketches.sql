@@ -1,8 +1,8 @@
 -- Each long series (256 points or more) packed into at most 1024 cells of equal width in
 -- environment steps (crates/server/src/store/sketch.rs), kept up to date at ingest: a chart over
 -- many long series reads one row per series. The store sketches the long series that migrations
--- left without one when it opens. Kept in step with migrations/sqlite/ (only the byte type and
--- SQLite's clustered table differ).
+-- left without one when it opens. Kept in step with migrations/sqlite/ (only the byte type,
+-- its storage and SQLite's clustered table differ).
 
 CREATE TABLE series_sketches (
     execution_id BIGINT NOT NULL REFERENCES executions (id),
@@ -14,3 +14,7 @@ CREATE TABLE series_sketches (
     cells BYTEA NOT NULL,
     PRIMARY KEY (execution_id, name)
 );
+
+-- Rewritten at each batch and read whole by charts: stored out of line but not compressed, so
+-- that neither pays for compression.
+ALTER TABLE series_sketches ALTER COLUMN cells SET STORAGE EXTERNAL;
