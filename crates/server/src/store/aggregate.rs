@@ -59,6 +59,43 @@ impl Bucket {
     }
 }
 
+/// One bucket over a group's executions: the sum and sum of squares of their means there, how
+/// many, their extremes and the first step.
+#[derive(Debug, Clone, Copy)]
+struct Across {
+    n: u64,
+    sum: f64,
+    sq: f64,
+    lo: f64,
+    hi: f64,
+    first: i64,
+}
+
+impl Default for Across {
+    fn default() -> Self {
+        Self {
+            n: 0,
+            sum: 0.0,
+            sq: 0.0,
+            lo: f64::INFINITY,
+            hi: f64::NEG_INFINITY,
+            first: i64::MAX,
+        }
+    }
+}
+
+impl Across {
+    fn add(&mut self, run: &Bucket) {
+        let mean = run.total / run.n;
+        self.n += 1;
+        self.sum += mean;
+        self.sq += mean * mean;
+        self.lo = self.lo.min(run.lo);
+        self.hi = self.hi.max(run.hi);
+        self.first = self.first.min(run.first);
+    }
+}
+
 /// The order of groups: by their values path by path, numbers by value (5 before 10), null
 /// first.
 fn key_order(a: &Map<String, Value>, b: &Map<String, Value>) -> std::cmp::Ordering {
@@ -274,32 +311,32 @@ impl Store {
         if widest as f64 > width {
             return Ok(None);
         }
-        // Per group and bucket: each execution's mean there, with the extremes and first step.
-        let mut groups: BTreeMap<String, BTreeMap<u64, Vec<Bucket>>> = BTreeMap::new();
+        // Per group and bucket, over its executions: their means there, extremes and first step.
+        let buckets = buckets as usize;
+        let mut groups: BTreeMap<String, Vec<Across>> = BTreeMap::new();
+        let mut run = vec![Bucket::default(); buckets];
         for ((grp, _), cells) in runs {
-            let mut run: BTreeMap<u64, Bucket> = BTreeMap::new();
+            run.fill(Bucket::default());
             for cell in cells {
-                let (b0, b1) = (
-                    (cell.first as f64 / width) as u64,
-                    (cell.last as f64 / width) as u64,
-                );
+                let bucket = |step: i64| ((step as f64 / width) as usize).min(buckets - 1);
+                let (b0, b1) = (bucket(cell.first), bucket(cell.last));
                 let span = (cell.last - cell.first) as f64;
-                for b in b0..=b1 {
+                for (b, share) in run.iter_mut().enumerate().take(b1 + 1).skip(b0) {
                     let from = (b as f64 * width).max(cell.first as f64);
                     let to = ((b + 1) as f64 * width).min(cell.last as f64);
-                    let share = if b0 == b1 {
+                    let part = if b0 == b1 {
                         1.0
                     } else {
                         ((to - from) / span).max(0.0)
                     };
-                    run.entry(b)
-                        .or_default()
-                        .add(&cell, share, from.ceil() as i64);
+                    share.add(&cell, part, from.ceil() as i64);
                 }
             }
-            let group = groups.entry(grp).or_default();
-            for (b, bucket) in run.into_iter().filter(|(_, b)| b.n > 0.0) {
-                group.entry(b).or_default().push(bucket);
+            let across = groups
+                .entry(grp)
+                .or_insert_with(|| vec![Across::default(); buckets]);
+            for (a, r) in across.iter_mut().zip(&run).filter(|(_, r)| r.n > 0.0) {
+                a.add(r);
             }
         }
         let mut series = Vec::with_capacity(groups.len());
@@ -308,24 +345,22 @@ impl Store {
                 key: group_key(group_by, &grp)?,
                 ..Default::default()
             };
-            for runs in buckets.into_values() {
-                let n = runs.len() as f64;
-                let means: Vec<f64> = runs.iter().map(|r| r.total / r.n).collect();
-                let mean = means.iter().sum::<f64>() / n;
-                let var = if runs.len() > 1 {
-                    means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / (n - 1.0)
+            for a in buckets.iter().filter(|a| a.n > 0) {
+                let n = a.n as f64;
+                let mean = a.sum / n;
+                // As the database's path: the sample variance from the sums.
+                let var = if a.n > 1 {
+                    ((a.sq - n * mean * mean) / (n - 1.0)).max(0.0)
                 } else {
                     0.0
                 };
-                g.x.push(runs.iter().map(|r| r.first).min().unwrap_or(0) as f64);
+                g.x.push(a.first as f64);
                 g.mean.push(mean);
                 g.std.push(var.sqrt());
-                g.min
-                    .push(runs.iter().map(|r| r.lo).fold(f64::INFINITY, f64::min));
-                g.max
-                    .push(runs.iter().map(|r| r.hi).fold(f64::NEG_INFINITY, f64::max));
-                g.count.push(runs.len() as u64);
-                g.executions = g.executions.max(runs.len() as u64);
+                g.min.push(a.lo);
+                g.max.push(a.hi);
+                g.count.push(a.n);
+                g.executions = g.executions.max(a.n);
             }
             series.push(g);
         }
