@@ -40,7 +40,8 @@ pub struct ExecutionQuery {
     pub sort: Option<String>,
     /// Figures of the results (SPECs, as for `sort`) to list beside each execution, in its
     /// `metrics`.
-    pub column: Option<Vec<String>>,
+    #[param(inline)]
+    pub column: Option<Vec<SpecText>>,
     /// Page size; 100 when absent.
     #[param(minimum = 0, maximum = 1000)]
     pub limit: Option<u64>,
@@ -48,6 +49,21 @@ pub struct ExecutionQuery {
     #[param(minimum = 0)]
     pub offset: Option<u64>,
 }
+
+/// A figure of the results as a query writes it (see `sort`): a string, never empty.
+pub struct SpecText;
+
+impl utoipa::PartialSchema for SpecText {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        utoipa::openapi::schema::ObjectBuilder::new()
+            .schema_type(utoipa::openapi::schema::Type::String)
+            .min_length(Some(1))
+            .build()
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for SpecText {}
 
 /// An aggregation's series, x axis, groups and buckets (beside the executions' filters).
 #[derive(IntoParams)]
