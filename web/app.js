@@ -670,6 +670,53 @@ const axis = (label, size) => ({
  * smooth, log_x, log_y), drawn from /api/aggregate and drawn again after each change that
  * `wants`, until `signal` aborts. `figure.dataset.points` counts the points drawn. Returns the
  * figure and its first drawing. */
+/** The wheel zooms the x axis about the cursor and a shift-drag pans it (a plain drag selects
+ * a range to zoom into, double-click zooms out: uPlot's own). A log axis zooms and pans in
+ * log space, evenly. `moved` is told of each change. */
+function wheelAndPan(u, moved) {
+  const log = u.scales.x.distr === 3;
+  const into = (v) => (log ? Math.log10(v) : v);
+  const back = (v) => (log ? 10 ** v : v);
+  const range = () => [into(u.scales.x.min), into(u.scales.x.max)];
+  const show = (lo, hi) => {
+    u.setScale('x', { min: back(lo), max: back(hi) });
+    moved();
+  };
+  u.over.addEventListener(
+    'wheel',
+    (e) => {
+      e.preventDefault();
+      const [lo, hi] = range();
+      const at = lo + (e.offsetX / u.over.clientWidth) * (hi - lo);
+      const factor = e.deltaY < 0 ? 0.8 : 1.25;
+      show(at - (at - lo) * factor, at + (hi - at) * factor);
+    },
+    { passive: false },
+  );
+  // Caught before uPlot's own drag, which a shift-drag would otherwise start.
+  u.over.addEventListener(
+    'mousedown',
+    (e) => {
+      if (!e.shiftKey) return;
+      e.preventDefault();
+      e.stopPropagation();
+      const [lo, hi] = range();
+      const perPixel = (hi - lo) / u.over.clientWidth;
+      const move = (m) => {
+        const shift = (m.clientX - e.clientX) * perPixel;
+        show(lo - shift, hi - shift);
+      };
+      const up = () => {
+        removeEventListener('mousemove', move);
+        removeEventListener('mouseup', up);
+      };
+      addEventListener('mousemove', move);
+      addEventListener('mouseup', up);
+    },
+    true,
+  );
+}
+
 function liveChart(query, { caption, id, height, yLabel }, signal, wants) {
   const metric = query.get('metric');
   const style = {
@@ -776,6 +823,18 @@ function liveChart(query, { caption, id, height, yLabel }, signal, wants) {
             (u) => {
               if (u.select.width > 0) zoomed = true;
             },
+          ],
+          // The x range shown, for whoever reads the page (the browser test).
+          setScale: [
+            (u, key) => {
+              if (key === 'x') figure.dataset.range = `${u.scales.x.min},${u.scales.x.max}`;
+            },
+          ],
+          ready: [
+            (u) =>
+              wheelAndPan(u, () => {
+                zoomed = true;
+              }),
           ],
         },
       },
@@ -1583,7 +1642,11 @@ async function compareView(root, query, signal) {
   const chart = liveChart(query, { id: 'chart', height: 420, yLabel: metric }, signal, wants);
   root.append(
     chart.figure,
-    el('p', { class: 'hint' }, 'Drag to zoom, double-click to zoom out, click a group to hide it.'),
+    el(
+      'p',
+      { class: 'hint' },
+      'Drag or scroll to zoom, shift-drag to pan, double-click to zoom out, click a group to hide it.',
+    ),
     downloads('/api/chart', query, 'chart', ['svg', 'tex', 'csv']),
   );
   await Promise.all([chart.drawn, metrics]);

@@ -374,9 +374,28 @@ async function main() {
         `at x=${entry.x}, ${entry.label} shows ${entry.value}, the API's mean is ${groups[i].mean[k]}`,
       );
     });
+    // The wheel zooms in about the cursor; a shift-drag pans by as much as the mouse moved.
+    const range = () => page.$eval('#chart', (f) => (f.dataset.range ?? '').split(',').map(Number));
+    const [lo, hi] = await range();
+    await page.mouse.wheel(0, -200);
+    const [zlo, zhi] = await until('the wheel zooms in', async () => {
+      const r = await range();
+      return r[1] - r[0] < hi - lo ? r : null;
+    });
+    check(zlo >= lo && zhi <= hi, `zoomed into [${zlo}, ${zhi}], outside [${lo}, ${hi}]`);
+    await page.keyboard.down('Shift');
+    await page.mouse.down();
+    await page.mouse.move(box.x + box.width * 0.4, box.y + box.height / 2, { steps: 4 });
+    await page.mouse.up();
+    await page.keyboard.up('Shift');
+    const [plo, phi] = await range();
+    check(
+      plo > zlo && Math.abs(phi - plo - (zhi - zlo)) < 1e-6 * (zhi - zlo),
+      `a shift-drag to the left pans [${zlo}, ${zhi}] right keeping its width: [${plo}, ${phi}]`,
+    );
     noPageErrors('compare');
     checked.push(
-      `#/compare draws /api/aggregate's ${points} points of ${METRIC} for env=${common}; at x=${legend[0].x} the legend shows ${legend.map((e) => e.value).join(', ')}`,
+      `#/compare draws /api/aggregate's ${points} points of ${METRIC} for env=${common}; at x=${legend[0].x} the legend shows ${legend.map((e) => e.value).join(', ')}; the wheel zooms [${lo}, ${hi}] to [${zlo.toFixed(0)}, ${zhi.toFixed(0)}] and a shift-drag pans it to [${plo.toFixed(0)}, ${phi.toFixed(0)}]`,
     );
 
     // Its SVG download is the server's SVG, fetched with the token and saved by the page.
