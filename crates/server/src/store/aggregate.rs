@@ -289,17 +289,9 @@ impl Store {
         .bind(metric);
         for row in sql.query().fetch_all(&self.pool).await? {
             let step = row.try_get::<i64, _>("step")?.max(0);
-            let value: f64 = row.try_get("value")?;
             runs.entry((row.try_get("grp")?, row.try_get("eid")?))
                 .or_default()
-                .push(Cell {
-                    n: 1.0,
-                    total: value,
-                    lo: value,
-                    hi: value,
-                    first: step,
-                    last: step,
-                });
+                .push(Cell::of(step, row.try_get("value")?));
         }
         // Equal buckets over [0, max step], as the database's path makes them.
         let end = runs.values().flatten().map(|c| c.last).max().unwrap_or(0);

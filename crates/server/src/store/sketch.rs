@@ -31,7 +31,8 @@ pub(super) struct Cell {
 }
 
 impl Cell {
-    fn of(step: i64, value: f64) -> Self {
+    /// One point, as a cell of its own.
+    pub fn of(step: i64, value: f64) -> Self {
         Self {
             n: 1.0,
             total: value,
