@@ -277,6 +277,17 @@ async function authorised(path, { signal, headers = {} } = {}) {
   return response;
 }
 
+/** A size in bytes, as the largest unit it has at least one of. */
+function bytes(n) {
+  const units = ['B', 'KiB', 'MiB', 'GiB', 'TiB'];
+  let i = 0;
+  while (n >= 1024 && i < units.length - 1) {
+    n /= 1024;
+    i += 1;
+  }
+  return `${i === 0 ? n : n.toFixed(1)} ${units[i]}`;
+}
+
 /** The server's `error` text of a failed answer. */
 async function failure(path, response) {
   const text = await response.text();
@@ -292,11 +303,10 @@ async function api(path, signal) {
   return body;
 }
 
-/** Download links for `base?query&format=F`, marked `data-format=F`. A click fetches the file
- * with the token (a plain link could not send it) and saves it from an object URL. */
-function downloads(base, query, name, formats) {
-  const problem = el('span', { class: 'error', role: 'alert', hidden: true });
-  const save = async (event) => {
+/** A click on a download link: fetches its file with the token (a plain link could not send
+ * it) and saves it from an object URL; a failure shows in `problem`. */
+function tokenDownload(problem, what) {
+  return async (event) => {
     event.preventDefault();
     const link = event.currentTarget;
     problem.hidden = true;
@@ -309,9 +319,15 @@ function downloads(base, query, name, formats) {
       setTimeout(() => URL.revokeObjectURL(url), 10_000);
     } catch (e) {
       if (e instanceof SignInNeeded) signIn(e);
-      else showProblem(problem, `No ${link.dataset.format}: ${e.message}`);
+      else showProblem(problem, `No ${what(link)}: ${e.message}`);
     }
   };
+}
+
+/** Download links for `base?query&format=F`, marked `data-format=F`. */
+function downloads(base, query, name, formats) {
+  const problem = el('span', { class: 'error', role: 'alert', hidden: true });
+  const save = tokenDownload(problem, (link) => link.dataset.format);
   return el(
     'p',
     { class: 'downloads' },
@@ -1375,6 +1391,10 @@ async function executionView(root, id, signal) {
   const series = el('tbody');
   const config = el('pre', { class: 'config' });
   const charts = el('div', { class: 'charts' });
+  const artifacts = el('tbody');
+  const artifactProblem = el('span', { class: 'error', role: 'alert', hidden: true });
+  const policyLink = el('p', { class: 'downloads' });
+  const noArtifacts = el('p', { class: 'empty' }, 'No checkpoint or policy yet.');
   const add = select('add', [], '');
   const noMetrics = el('p', { class: 'empty' }, 'No metrics yet.');
   const title = el('h1', {}, `Execution ${id}`);
@@ -1395,9 +1415,32 @@ async function executionView(root, id, signal) {
       el('thead', {}, el('tr', {}, el('th', {}, 'Series'), el('th', { class: 'num' }, 'Points'))),
       series,
     ),
+    el('h2', {}, 'Policy and checkpoints'),
+    policyLink,
+    noArtifacts,
+    el(
+      'table',
+      { id: 'artifacts' },
+      el(
+        'thead',
+        {},
+        el(
+          'tr',
+          {},
+          el('th', {}, 'Kind'),
+          el('th', { class: 'num' }, 'Step'),
+          el('th', { class: 'num' }, 'Attempt'),
+          el('th', { class: 'num' }, 'Size'),
+          el('th', {}, ''),
+        ),
+      ),
+      artifacts,
+    ),
+    artifactProblem,
     el('h2', {}, 'Resolved configuration'),
     config,
   );
+  const save = tokenDownload(artifactProblem, (link) => link.dataset.kind);
 
   const charted = new Set();
   let executionId;
@@ -1466,6 +1509,44 @@ async function executionView(root, id, signal) {
       ),
     );
     config.textContent = JSON.stringify(x.config, null, 2);
+    const held = await api(`/api/executions/${x.id}/artifacts`, signal);
+    const link = (href, kind, name, text) =>
+      el('a', { href, download: name, dataset: { kind }, onclick: save }, text);
+    const policy = held.find((a) => a.kind === 'policy');
+    policyLink.replaceChildren(
+      ...(policy
+        ? [
+            link(
+              `/api/executions/${x.id}/policy`,
+              'policy',
+              `polab-execution${x.id}-policy.tar`,
+              x.state === 'succeeded' ? 'Download the final policy' : 'Download the latest policy',
+            ),
+            ` (step ${policy.step}; run it with `,
+            el('code', {}, 'polab eval --policy FILE'),
+            ')',
+          ]
+        : []),
+    );
+    noArtifacts.hidden = held.length > 0;
+    artifacts.closest('table').hidden = held.length === 0;
+    artifacts.replaceChildren(
+      ...held.map((a) =>
+        el(
+          'tr',
+          {},
+          el('td', {}, a.kind),
+          el('td', { class: 'num' }, a.step),
+          el('td', { class: 'num' }, a.attempt),
+          el('td', { class: 'num' }, bytes(a.size)),
+          el(
+            'td',
+            {},
+            link(`/api/artifacts/${a.id}`, a.kind, `polab-job${a.job_id}-${a.kind}-${a.step}.tar`, 'download'),
+          ),
+        ),
+      ),
+    );
     const names = x.series.map((s) => s.name);
     // A running execution's main metrics get their charts as their first points arrive.
     const drawn = DETAIL_METRICS.filter((m) => names.includes(m) && !charted.has(m)).map(addChart);

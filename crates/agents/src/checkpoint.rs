@@ -108,6 +108,30 @@ pub(crate) fn load<P: DeserializeOwned>(
     Ok((sac, replay, progress))
 }
 
+/// Where a policy's files are in `dir`: a policy's own directory (`config.json` and
+/// `actor.bpk`, what a policy artifact unpacks to), or a run's directory with a checkpoint.
+fn policy_root(dir: &Path) -> PathBuf {
+    let checkpoint = current(dir);
+    if checkpoint.join(ACTOR.file).exists() {
+        checkpoint
+    } else {
+        dir.to_path_buf()
+    }
+}
+
+/// The configuration of the policy in `dir` (see [`policy_root`]).
+pub(crate) fn read_policy_config<C: DeserializeOwned>(dir: &Path) -> Result<C, CheckpointError> {
+    let path = policy_root(dir).join("config.json");
+    let bytes = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
+}
+
+/// `sac` with the actor of the policy in `dir`; the rest of it untouched.
+pub(crate) fn load_actor(dir: &Path, mut sac: Sac) -> Result<Sac, CheckpointError> {
+    sac.actor = ACTOR.load(&policy_root(dir), sac.actor)?;
+    Ok(sac)
+}
+
 /// The dual variables and counters of a checkpoint.
 #[derive(Serialize, Deserialize)]
 struct Duals {

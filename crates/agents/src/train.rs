@@ -240,6 +240,8 @@ const TRAIN_EPISODES: u64 = 1;
 const EVAL_EPISODES: u64 = 2;
 /// The episode length assumed for the cost limit when an id has no time limit.
 const UNLIMITED_HORIZON: usize = 1000;
+/// The evaluation round of the final evaluation (the epochs' rounds are their numbers).
+const FINAL_ROUND: u64 = u64::MAX;
 /// A progress event every this many steps.
 const PROGRESS_EVERY: u64 = 250;
 
@@ -338,6 +340,40 @@ impl Trainer {
         trainer.progress = progress;
         trainer.replay_current_episode()?;
         Ok(trainer)
+    }
+
+    /// A fresh run of the configuration saved with a policy in `dir` (a policy's
+    /// `config.json` and `actor.bpk`, or a run's checkpoint), acting with that policy's actor:
+    /// [`Trainer::evaluate_final`] then plays the episodes of the run's final evaluation. `seed`
+    /// and `env` replace the configuration's (an environment of the same dimensions).
+    pub fn for_policy(
+        dir: &Path,
+        seed: Option<u64>,
+        env: Option<&str>,
+        registry: &Registry,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
+        let mut config: TrainConfig = checkpoint::read_policy_config(dir)?;
+        if let Some(seed) = seed {
+            config.seed = seed;
+        }
+        if let Some(env) = env {
+            config.env = env.to_owned();
+            config.env_params = Params::new();
+        }
+        let mut trainer = Self::new(config, registry, device, None)?;
+        trainer.sac = checkpoint::load_actor(dir, trainer.sac)?;
+        Ok(trainer)
+    }
+
+    /// `episodes` deterministic episodes of the final evaluation: those of the run's final
+    /// figures (the first `final_eval_episodes`), for the same seed.
+    pub fn evaluate_final(
+        &mut self,
+        episodes: usize,
+        sink: &mut dyn Sink,
+    ) -> Result<Vec<EpisodeRecord>, TrainError> {
+        self.evaluate(FINAL_ROUND, episodes, sink)
     }
 
     /// The run's configuration.
@@ -513,7 +549,7 @@ impl Trainer {
                 epoch_clock = Instant::now();
             }
         }
-        let finals = self.evaluate(u64::MAX, self.config.final_eval_episodes, sink)?;
+        let finals = self.evaluate(FINAL_ROUND, self.config.final_eval_episodes, sink)?;
         let (train_return, train_cost) = self.progress.after_pretraining.means();
         sink.emit(&Event::Finished {
             step: self.progress.step,

@@ -7,7 +7,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::{
-    Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
+    Artifact, ArtifactId, ArtifactKind, ArtifactUpload, PolicyQuery, Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
     ExecutionDetail, ExecutionFilter, ExecutionId, Experiment, ExperimentId, ExperimentSpec,
     Finish, Format, GroupSeries, Health, Heartbeat, HeartbeatResponse, Job, JobId, NewToken, Page,
     RunEvent, RunRequest, RunStarted, Series, SummaryTable, TableRequest, Token, TokenRequest,
@@ -30,6 +30,9 @@ pub enum ClientError {
     /// The answer could not be read.
     #[error("unexpected answer: {0}")]
     Decode(#[source] reqwest::Error),
+    /// A download could not be written where it was going.
+    #[error("writing the download: {0}")]
+    Write(#[source] std::io::Error),
 }
 
 impl ClientError {
@@ -41,7 +44,7 @@ impl ClientError {
             Self::Status { status, .. } => {
                 status.is_server_error() || *status == StatusCode::TOO_MANY_REQUESTS
             }
-            Self::Decode(_) => false,
+            Self::Decode(_) | Self::Write(_) => false,
         }
     }
 
@@ -53,6 +56,10 @@ impl ClientError {
         }
     }
 }
+
+/// How long an artifact's upload or download may take: long enough for a replay buffer of a
+/// million steps over a slow link.
+const ARTIFACT_TIMEOUT: Duration = Duration::from_secs(3600);
 
 /// A client of one server, with an optional API token.
 #[derive(Debug, Clone)]
@@ -304,5 +311,108 @@ impl Client {
     /// `POST /api/tokens`: a new API token (admin only).
     pub async fn create_token(&self, request: &TokenRequest) -> Result<NewToken, ClientError> {
         self.post("/api/tokens", request).await
+    }
+
+    /// `POST /api/jobs/{id}/artifacts`: streams `body` in as an artifact of `upload`'s attempt.
+    pub async fn upload_artifact(
+        &self,
+        job: JobId,
+        upload: &ArtifactUpload,
+        body: reqwest::Body,
+    ) -> Result<Artifact, ClientError> {
+        Self::send(
+            self.request(reqwest::Method::POST, &format!("/api/jobs/{job}/artifacts"))
+                .query(upload)
+                .header(reqwest::header::CONTENT_TYPE, "application/octet-stream")
+                .timeout(ARTIFACT_TIMEOUT)
+                .body(body),
+        )
+        .await
+    }
+
+    /// `GET /api/jobs/{id}/artifacts`: a job's artifacts (of `kind`, or all), newest first.
+    pub async fn job_artifacts(
+        &self,
+        job: JobId,
+        kind: Option<ArtifactKind>,
+    ) -> Result<Vec<Artifact>, ClientError> {
+        let query: Vec<(&str, &str)> = kind.iter().map(|k| ("kind", k.as_str())).collect();
+        Self::send(
+            self.request(reqwest::Method::GET, &format!("/api/jobs/{job}/artifacts"))
+                .query(&query),
+        )
+        .await
+    }
+
+    /// `GET /api/executions/{id}/artifacts`.
+    pub async fn execution_artifacts(
+        &self,
+        execution: ExecutionId,
+    ) -> Result<Vec<Artifact>, ClientError> {
+        self.get(&format!("/api/executions/{execution}/artifacts"))
+            .await
+    }
+
+    /// `GET /api/artifacts/{id}`, written into `out` as it arrives; answers the bytes written.
+    pub async fn download_artifact(
+        &self,
+        id: ArtifactId,
+        out: &mut impl std::io::Write,
+    ) -> Result<u64, ClientError> {
+        self.download(self.request(reqwest::Method::GET, &format!("/api/artifacts/{id}")), out)
+            .await
+    }
+
+    /// `GET /api/executions/{id}/policy`: the execution's latest policy, or the one at `step`,
+    /// written into `out`.
+    pub async fn download_policy(
+        &self,
+        execution: ExecutionId,
+        step: Option<u64>,
+        out: &mut impl std::io::Write,
+    ) -> Result<u64, ClientError> {
+        let request = self
+            .request(
+                reqwest::Method::GET,
+                &format!("/api/executions/{execution}/policy"),
+            )
+            .query(&PolicyQuery { step });
+        self.download(request, out).await
+    }
+
+    /// Downloads `url` (a whole address, with this client's token) into `out`.
+    pub async fn download_url(
+        &self,
+        url: &str,
+        out: &mut impl std::io::Write,
+    ) -> Result<u64, ClientError> {
+        let request = self.http.get(url);
+        let request = match &self.token {
+            Some(token) => request.bearer_auth(token.expose()),
+            None => request,
+        };
+        self.download(request, out).await
+    }
+
+    async fn download(
+        &self,
+        request: RequestBuilder,
+        out: &mut impl std::io::Write,
+    ) -> Result<u64, ClientError> {
+        let mut response = Self::answer(request.timeout(ARTIFACT_TIMEOUT)).await?;
+        let mut written = 0;
+        while let Some(chunk) = response.chunk().await.map_err(ClientError::Unreachable)? {
+            out.write_all(&chunk).map_err(ClientError::Write)?;
+            written += chunk.len() as u64;
+        }
+        out.flush().map_err(ClientError::Write)?;
+        Ok(written)
+    }
+
+    /// `DELETE /api/experiments/{id}` (admin only): the experiment and all it holds.
+    pub async fn delete_experiment(&self, id: ExperimentId) -> Result<(), ClientError> {
+        Self::answer(self.request(reqwest::Method::DELETE, &format!("/api/experiments/{id}")))
+            .await
+            .map(drop)
     }
 }

@@ -45,6 +45,8 @@ id! {
     ExecutionId;
     /// An API token's id (not its secret).
     TokenId;
+    /// A stored artifact's id (a checkpoint or a policy).
+    ArtifactId;
 }
 
 /// An API token's secret. `Debug` and `Display` hide it, so that a configuration or a request

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use utoipa::ToSchema;
 
+mod artifacts;
 mod client;
 mod ids;
 pub mod metrics;
@@ -19,8 +20,11 @@ mod search;
 mod spec;
 mod whole;
 
+pub use artifacts::{
+    Artifact, ArtifactKind, ArtifactQuery, ArtifactUpload, PolicyQuery, SHA256_HEADER,
+};
 pub use client::{Client, ClientError};
-pub use ids::{ExecutionId, ExperimentId, JobId, Token, TokenId};
+pub use ids::{ArtifactId, ExecutionId, ExperimentId, JobId, Token, TokenId};
 pub use query::{AggregateQuery, ChartQuery, ExecutionQuery, TableQuery};
 pub use search::{Comparison, METRIC_PREFIX, MetricFilter, MetricSpec, SortKey, Summary};
 pub use spec::{

@@ -14,6 +14,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 mod bench;
 mod envs;
+mod eval;
 mod export;
 mod platform;
 mod reproduce;
@@ -38,6 +39,9 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Train one agent (safety-aware SAC) and write its metrics and checkpoints.
     Train(Box<train::TrainArgs>),
+    /// Run a trained policy (a file, or an execution's from the server) for deterministic
+    /// episodes.
+    Eval(eval::EvalArgs),
     /// A server, two workers and a small experiment queue in one process: the platform at a
     /// glance.
     Demo(platform::DemoArgs),
@@ -79,6 +83,7 @@ fn try_main(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Envs(command) => envs::run(command),
         Command::Train(args) => train::run(*args),
+        Command::Eval(args) => eval::run(args),
         Command::Bench(command) => bench::run(command),
         Command::Demo(args) => platform::demo(args),
         Command::Serve(args) => platform::serve(args),

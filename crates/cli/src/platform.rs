@@ -9,6 +9,7 @@ use anyhow::Context;
 use polab_agents::resolve_config;
 use polab_api::{Client, ExecutionFilter, ExperimentId, ExperimentSpec, Role, Token};
 use polab_runner::{WorkError, WorkSummary, WorkerConfig};
+use polab_server::artifacts::Artifacts;
 use polab_server::{AppState, Settings, Store};
 use serde_json::json;
 use tokio::sync::watch;
@@ -43,11 +44,39 @@ pub struct DatabaseArgs {
 }
 
 impl DatabaseArgs {
+    fn url(&self) -> String {
+        self.database_url.clone().unwrap_or_else(Store::default_url)
+    }
+
     pub(crate) async fn open(&self) -> anyhow::Result<Store> {
-        let url = self.database_url.clone().unwrap_or_else(Store::default_url);
+        let url = self.url();
         Store::connect(&url)
             .await
             .with_context(|| format!("opening the store at {url}"))
+    }
+}
+
+/// Where artifacts go.
+#[derive(Debug, clap::Args)]
+pub struct ArtifactArgs {
+    /// The artifact store (checkpoints and policies): a directory, `s3://BUCKET/PREFIX`,
+    /// `gs://...`, `az://...` or `memory://`; cloud stores read their credentials and endpoint
+    /// from the environment (`AWS_ACCESS_KEY_ID`, `AWS_ENDPOINT`, ...). Default: `artifacts/`
+    /// beside the SQLite file, or under the user's data directory.
+    #[arg(long, env = "POLAB_ARTIFACTS")]
+    artifacts: Option<String>,
+    /// Checkpoints (and policies) kept per job: the newest, by step.
+    #[arg(long, default_value_t = 3)]
+    keep_artifacts: usize,
+}
+
+impl ArtifactArgs {
+    pub(crate) async fn open(&self, database: &DatabaseArgs) -> anyhow::Result<Artifacts> {
+        let url = self
+            .artifacts
+            .clone()
+            .unwrap_or_else(|| Artifacts::default_url(&database.url()));
+        Ok(Artifacts::open(&url).await?)
     }
 }
 
@@ -56,6 +85,8 @@ impl DatabaseArgs {
 pub struct ServeArgs {
     #[command(flatten)]
     database: DatabaseArgs,
+    #[command(flatten)]
+    artifacts: ArtifactArgs,
     /// Address to listen on.
     #[arg(long, env = "POLAB_BIND", default_value = "127.0.0.1:8080")]
     bind: SocketAddr,
@@ -136,9 +167,10 @@ pub struct WorkArgs {
     /// Send metrics at least this often.
     #[arg(long, default_value_t = 2.0)]
     flush_seconds: f64,
-    /// Exit once the queue is empty.
-    #[arg(long)]
-    exit_when_idle: bool,
+    /// Exit once the queue has been empty for this many seconds (at once when none are given):
+    /// a cloud VM's worker exits and the VM shuts down, so that an empty queue costs nothing.
+    #[arg(long, value_name = "SECONDS", num_args = 0..=1, default_missing_value = "0")]
+    exit_when_idle: Option<f64>,
     /// Leave jobs that run a command (a program of the submitter's) to other workers.
     #[arg(long)]
     no_commands: bool,
@@ -152,6 +184,8 @@ pub struct WorkArgs {
 pub struct DemoArgs {
     #[command(flatten)]
     database: DatabaseArgs,
+    #[command(flatten)]
+    artifacts: ArtifactArgs,
     /// Address to serve on.
     #[arg(long, default_value = "127.0.0.1:8080")]
     bind: SocketAddr,
@@ -209,6 +243,7 @@ fn settings(lease_seconds: f64, protect_reads: bool) -> anyhow::Result<Settings>
 
 pub(crate) async fn start_server(
     store: Store,
+    artifacts: Artifacts,
     bind: SocketAddr,
     settings: Settings,
     mut stop: watch::Receiver<bool>,
@@ -217,7 +252,7 @@ pub(crate) async fn start_server(
         .await
         .with_context(|| format!("listening on {bind}"))?;
     let addr = listener.local_addr()?;
-    let state = AppState::new(store, settings, Arc::new(resolve_config));
+    let state = AppState::new(store, artifacts, settings, Arc::new(resolve_config));
     let task = tokio::spawn(polab_server::serve(listener, state, async move {
         let _ = stop.wait_for(|s| *s).await;
     }));
@@ -228,10 +263,15 @@ pub(crate) async fn start_server(
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = args.database.open().await?;
-        let settings = settings(args.lease_seconds, args.protect_reads)?;
-        let (addr, task) = start_server(store.clone(), args.bind, settings, stop_signal()).await?;
+        let artifacts = args.artifacts.open(&args.database).await?;
+        let mut settings = settings(args.lease_seconds, args.protect_reads)?;
+        settings.keep_artifacts = args.artifacts.keep_artifacts;
+        let artifacts_url = artifacts.url().to_owned();
+        let (addr, task) =
+            start_server(store.clone(), artifacts, args.bind, settings, stop_signal()).await?;
         tracing::info!(
             database = store.dialect().name(),
+            artifacts = %artifacts_url,
             "serving on http://{addr}"
         );
         task.await??;
@@ -324,7 +364,13 @@ fn worker_config(args: &WorkArgs) -> anyhow::Result<WorkerConfig> {
     }
     config.image.clone_from(&args.image);
     config.backend = args.backend.into();
-    config.exit_when_idle = args.exit_when_idle;
+    if let Some(seconds) = args.exit_when_idle {
+        anyhow::ensure!(
+            seconds.is_finite() && seconds >= 0.0,
+            "--exit-when-idle takes seconds, zero or more"
+        );
+        config.exit_when_idle = Some(Duration::from_secs_f64(seconds));
+    }
     config.flush_every = Duration::from_secs_f64(args.flush_seconds);
     config.commands = !args.no_commands;
     config.grace = Duration::from_secs_f64(args.grace_seconds);
@@ -363,9 +409,16 @@ fn demo_spec() -> ExperimentSpec {
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = args.database.open().await?;
+        let artifacts = args.artifacts.open(&args.database).await?;
         let stop = stop_signal();
-        let (addr, server) =
-            start_server(store.clone(), args.bind, Settings::default(), stop.clone()).await?;
+        let (addr, server) = start_server(
+            store.clone(),
+            artifacts,
+            args.bind,
+            Settings::default(),
+            stop.clone(),
+        )
+        .await?;
         let base = format!("http://{addr}");
         let submitter = Client::new(
             &base,
@@ -422,7 +475,7 @@ pub(crate) async fn local_workers(
         config.name = format!("{name}-worker-{w}");
         config.work_dir = work.join(format!("worker-{w}"));
         config.poll = Duration::from_millis(500);
-        config.exit_when_idle = exit_when_idle;
+        config.exit_when_idle = exit_when_idle.then_some(Duration::ZERO);
         workers.push(tokio::spawn(polab_runner::work(config, stop.clone())));
     }
     Ok(workers)

@@ -1,6 +1,7 @@
 //! A job that runs polab's agent: the trainer on a thread of its own, its events turned into
-//! metric points and uploaded in numbered batches, resumed from this machine's checkpoint of
-//! the same job when there is one.
+//! metric points and uploaded in numbered batches, its checkpoints and policies streamed to the
+//! artifact store ([`crate::artifacts`]); resumed from the job's latest checkpoint, this
+//! machine's or the store's, when there is one.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
@@ -9,11 +10,12 @@ use std::time::Duration;
 
 use polab_agents::events::{EpisodeRecord, Phase};
 use polab_agents::{Backend, Event, FileSink, RunEnd, Sink, TrainConfig, Trainer};
-use polab_api::{Batch, Claim, Client, Point, metrics};
+use polab_api::{Batch, Claim, Client, ClientError, Point, metrics};
 use polab_envs::Registry;
-use serde_json::Value;
+use serde_json::{Value, json};
 use tokio::sync::mpsc;
 
+use crate::artifacts::{self, Snapshot};
 use crate::{Ended, KEEP_GOING, STOP_LOST, WorkError, WorkerConfig, patiently};
 
 /// Turns run events into metric points and the events stored beside them.
@@ -113,16 +115,31 @@ impl Metrics {
     }
 }
 
-/// Sends the trainer's events to the uploader (and, through [`FileSink`], to the job's local log).
+/// Sends the trainer's events to the uploader (and, through [`FileSink`], to the job's local
+/// log), and each checkpoint, frozen, to the artifacts' uploader.
 struct ChannelSink {
     events: mpsc::UnboundedSender<(Event, f64)>,
     wall: f64,
+    dir: std::path::PathBuf,
+    snapshots: mpsc::UnboundedSender<Snapshot>,
+    notes: mpsc::UnboundedSender<Value>,
 }
 
 impl Sink for ChannelSink {
     fn emit(&mut self, event: &Event) -> std::io::Result<()> {
         if let Event::Epoch(e) = event {
             self.wall = e.wall_time;
+        }
+        if let Event::Checkpoint { step } = event {
+            // A snapshot that cannot be taken (a full disk) costs this upload, not the run.
+            match artifacts::snapshot(&self.dir, *step) {
+                Ok(snapshot) => {
+                    let _ = self.snapshots.send(snapshot);
+                }
+                Err(e) => {
+                    let _ = self.notes.send(artifact_error(*step, "snapshotting", &e));
+                }
+            }
         }
         // The uploader outlives the trainer; a closed channel means the job is being abandoned.
         let _ = self.events.send((event.clone(), self.wall));
@@ -178,6 +195,88 @@ fn trainer_for(
     Ok((trainer, Vec::new()))
 }
 
+/// An event of the execution's log that says an artifact's upload failed.
+fn artifact_error(step: u64, action: &str, e: &dyn std::fmt::Display) -> Value {
+    json!({"event": "artifact_error", "step": step, "action": action, "error": e.to_string()})
+}
+
+/// Uploads of a job's last snapshot once training has ended, before it gives up.
+const FINAL_TRIES: u32 = 6;
+
+/// Uploads the newest snapshot that `snapshots` brings, until it closes: a snapshot whose
+/// upload fails is tried again, until a newer one supersedes it (or, once training is over,
+/// [`FINAL_TRIES`] times). A refused attempt (409) sets `reason` to lost.
+async fn upload_snapshots(
+    client: Client,
+    claim: Claim,
+    mut snapshots: mpsc::UnboundedReceiver<Snapshot>,
+    notes: mpsc::UnboundedSender<Value>,
+    reason: Arc<AtomicU8>,
+) {
+    let mut open = true;
+    let mut next = snapshots.recv().await;
+    while let Some(mut snapshot) = next.take() {
+        while let Ok(newer) = snapshots.try_recv() {
+            artifacts::discard(&snapshot);
+            snapshot = newer;
+        }
+        let mut tries = 0;
+        loop {
+            match send_snapshot(&client, &claim, &snapshot).await {
+                Ok(()) => break,
+                Err(e) if e.status() == Some(reqwest::StatusCode::CONFLICT) => {
+                    tracing::warn!(job = %claim.job_id, error = %e, "the server refused an artifact");
+                    reason.store(STOP_LOST, Ordering::Relaxed);
+                    artifacts::discard(&snapshot);
+                    return;
+                }
+                Err(e) => {
+                    tracing::warn!(job = %claim.job_id, step = snapshot.step, error = %e, "an artifact's upload failed");
+                    let _ = notes.send(artifact_error(snapshot.step, "uploading", &e));
+                    tries += 1;
+                    if !open && tries >= FINAL_TRIES {
+                        break;
+                    }
+                }
+            }
+            let wait = tokio::time::sleep(crate::backoff(tries));
+            if open {
+                tokio::select! {
+                    _ = wait => {}
+                    newer = snapshots.recv() => match newer {
+                        Some(newer) => {
+                            artifacts::discard(&snapshot);
+                            snapshot = newer;
+                            tries = 0;
+                        }
+                        None => open = false,
+                    },
+                }
+            } else {
+                wait.await;
+            }
+        }
+        artifacts::discard(&snapshot);
+        if open {
+            next = snapshots.recv().await;
+        }
+    }
+}
+
+/// Packs a snapshot and uploads its checkpoint, then its policy.
+async fn send_snapshot(client: &Client, claim: &Claim, snapshot: &Snapshot) -> Result<(), ClientError> {
+    let frozen = snapshot.clone();
+    let packed = tokio::task::spawn_blocking(move || artifacts::pack_snapshot(&frozen))
+        .await
+        .map_err(std::io::Error::other)
+        .and_then(|packed| packed)
+        .map_err(ClientError::Write)?;
+    for artifact in &packed {
+        artifacts::upload(client, claim.job_id, claim.attempt, snapshot.step, artifact).await?;
+    }
+    Ok(())
+}
+
 /// Trains the claimed job in `dir` until it ends or `reason` asks it to stop, uploading as it
 /// goes; a batch the server refuses (another attempt holds the job) sets `reason` to lost.
 pub(crate) async fn run(
@@ -188,8 +287,19 @@ pub(crate) async fn run(
     reason: &Arc<AtomicU8>,
 ) -> Result<Ended, WorkError> {
     let job = claim.job_id;
+    // A machine without the job's latest checkpoint (a new VM) fetches it from the store.
+    let restored = artifacts::restore(client, job, dir).await;
     let stop_flag: Arc<OnceLock<Arc<AtomicBool>>> = Arc::default();
     let (events_tx, mut events_rx) = mpsc::unbounded_channel();
+    let (snapshots_tx, snapshots_rx) = mpsc::unbounded_channel();
+    let (notes_tx, mut notes_rx) = mpsc::unbounded_channel();
+    let uploader = tokio::spawn(upload_snapshots(
+        client.clone(),
+        claim.clone(),
+        snapshots_rx,
+        notes_tx.clone(),
+        reason.clone(),
+    ));
     let backend = config.backend;
     let trainer_dir = dir.to_owned();
     let trainer_claim = claim.clone();
@@ -200,6 +310,9 @@ pub(crate) async fn run(
         let mut channel = ChannelSink {
             events: events_tx,
             wall: 0.0,
+            dir: trainer_dir.clone(),
+            snapshots: snapshots_tx,
+            notes: notes_tx,
         };
         for event in &earlier {
             channel.emit(event).map_err(|e| e.to_string())?;
@@ -224,20 +337,34 @@ pub(crate) async fn run(
     });
 
     // Uploads: numbered batches, each sent until the server has it, in order.
+    // Runs until the trainer has ended and the artifacts' uploader with it.
     let mut seq = 0;
-    let mut pending = Metrics::default();
+    let mut pending = Metrics {
+        events: restored,
+        ..Metrics::default()
+    };
     let mut tick = tokio::time::interval(config.flush_every);
-    let mut open = true;
+    let (mut open, mut noting) = (true, true);
     let mut lost = false;
-    while open {
+    while open || noting {
         let flush = tokio::select! {
-            received = events_rx.recv() => match received {
+            received = events_rx.recv(), if open => match received {
                 Some((event, wall)) => {
                     pending.add(&event, wall);
                     pending.points.len() >= config.flush_points
                 }
                 None => {
                     open = false;
+                    true
+                }
+            },
+            note = notes_rx.recv(), if noting => match note {
+                Some(note) => {
+                    pending.events.push(note);
+                    false
+                }
+                None => {
+                    noting = false;
                     true
                 }
             },
@@ -264,6 +391,7 @@ pub(crate) async fn run(
     }
     let ended = training.await.map_err(std::io::Error::other)?;
     control.abort();
+    uploader.await.map_err(std::io::Error::other)?;
     Ok(match ended {
         Ok(RunEnd::Finished) => Ended::Finished,
         Ok(RunEnd::Stopped) => Ended::Stopped,

@@ -20,7 +20,10 @@ use polab_api::{Claim, ClaimRequest, Client, ClientError, Finish, Heartbeat, Out
 use tokio::sync::watch;
 
 mod agent;
+mod artifacts;
 pub mod command;
+
+pub use artifacts::unpack;
 
 /// The code version a worker reports: the git commit it was built from (`build.rs`; the images
 /// pass it as `POLAB_VERSION`), else the crate's version.
@@ -52,8 +55,9 @@ pub struct WorkerConfig {
     pub flush_every: Duration,
     /// ... or once this many points are waiting.
     pub flush_points: usize,
-    /// Stop when the queue is empty rather than wait for more.
-    pub exit_when_idle: bool,
+    /// Stop once the queue has been empty this long (zero: as soon as it is) rather than wait
+    /// for more: a cloud VM that then shuts down costs nothing while there is no work.
+    pub exit_when_idle: Option<Duration>,
     /// Take jobs that run a command (a program of the user's) as well as polab's agent.
     pub commands: bool,
     /// How long a command has to exit after SIGTERM before it is killed.
@@ -76,7 +80,7 @@ impl WorkerConfig {
             poll: Duration::from_secs(2),
             flush_every: Duration::from_secs(2),
             flush_points: 2000,
-            exit_when_idle: false,
+            exit_when_idle: None,
             commands: true,
             grace: Duration::from_secs(10),
         }
@@ -120,7 +124,7 @@ pub enum WorkError {
 }
 
 /// Runs `config.concurrency` slots until `stop` turns true (jobs then checkpoint and are handed
-/// back) or, with `exit_when_idle`, until the queue is empty.
+/// back) or, with `exit_when_idle`, until the queue has been empty that long.
 pub async fn work(
     config: WorkerConfig,
     stop: watch::Receiver<bool>,
@@ -173,14 +177,29 @@ async fn run_slot(
     };
     let mut summary = WorkSummary::default();
     let mut tries = 0;
+    let mut idle_since = None;
     while !*stop.borrow() {
         match client.claim(&request).await {
             Ok(response) => {
                 tries = 0;
                 match response.claim {
-                    Some(claim) => summary.add(run_job(config, client, claim, stop.clone()).await?),
-                    None if config.exit_when_idle => break,
-                    None => sleep_or_stop(config.poll, &mut stop).await,
+                    Some(claim) => {
+                        idle_since = None;
+                        summary.add(run_job(config, client, claim, stop.clone()).await?);
+                    }
+                    None => {
+                        let since = *idle_since.get_or_insert_with(std::time::Instant::now);
+                        if let Some(limit) = config.exit_when_idle {
+                            let left = limit.saturating_sub(since.elapsed());
+                            if left.is_zero() {
+                                tracing::info!(slot, idle = ?limit, "the queue stayed empty: exiting");
+                                break;
+                            }
+                            sleep_or_stop(config.poll.min(left), &mut stop).await;
+                        } else {
+                            sleep_or_stop(config.poll, &mut stop).await;
+                        }
+                    }
                 }
             }
             Err(e) if e.is_transient() => {

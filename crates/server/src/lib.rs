@@ -4,9 +4,11 @@
 //!
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
-//! use polab_server::{AppState, Settings, Store};
+//! use polab_server::{AppState, Settings, Store, artifacts::Artifacts};
 //! let store = Store::connect("sqlite::memory:").await?;
-//! let state = AppState::new(store, Settings::default(), std::sync::Arc::new(Ok::<_, String>));
+//! let artifacts = Artifacts::open("memory://").await?;
+//! let resolve = std::sync::Arc::new(Ok::<_, String>);
+//! let state = AppState::new(store, artifacts, Settings::default(), resolve);
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:8080").await?;
 //! polab_server::serve(listener, state, std::future::pending()).await?;
 //! # Ok(()) }
@@ -18,6 +20,9 @@ use std::time::Duration;
 
 use serde_json::Value;
 
+use crate::artifacts::Artifacts;
+
+pub mod artifacts;
 pub mod changes;
 mod http;
 pub mod results;
@@ -61,8 +66,10 @@ pub struct Settings {
     pub lease: Duration,
     /// Whether reads need a token too.
     pub protect_reads: bool,
-    /// The largest request body accepted.
+    /// The largest request body accepted (artifacts stream in, unbounded).
     pub max_body_bytes: usize,
+    /// Artifacts of each kind kept per job: the newest, by step (the final policy among them).
+    pub keep_artifacts: usize,
 }
 
 impl Default for Settings {
@@ -71,6 +78,7 @@ impl Default for Settings {
             lease: Duration::from_secs(60),
             protect_reads: false,
             max_body_bytes: 8 << 20,
+            keep_artifacts: 3,
         }
     }
 }
@@ -79,15 +87,17 @@ impl Default for Settings {
 #[derive(Clone)]
 pub struct AppState {
     store: Store,
+    artifacts: Artifacts,
     settings: Arc<Settings>,
     resolve: Resolver,
 }
 
 impl AppState {
-    /// The state of a server over `store`.
-    pub fn new(store: Store, settings: Settings, resolve: Resolver) -> Self {
+    /// The state of a server over `store`, keeping artifacts in `artifacts`.
+    pub fn new(store: Store, artifacts: Artifacts, settings: Settings, resolve: Resolver) -> Self {
         Self {
             store,
+            artifacts,
             settings: Arc::new(settings),
             resolve,
         }

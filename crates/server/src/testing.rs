@@ -10,6 +10,7 @@ use polab_api::{ClaimRequest, Client, ExperimentSpec, Role, set_path};
 use serde_json::{Value, json};
 use sqlx::Connection;
 
+use crate::artifacts::Artifacts;
 use crate::{AppState, Dialect, Resolver, Settings, Store};
 
 /// The variable that names the PostgreSQL server of the tests (`scripts/test` starts one).
@@ -74,6 +75,8 @@ pub struct TestServer {
     pub addr: SocketAddr,
     /// Its store.
     pub store: Store,
+    /// Its artifact store (in memory).
+    pub artifacts: Artifacts,
     /// A client with a worker token.
     pub worker: Client,
     /// A client with a submitter token.
@@ -103,7 +106,10 @@ pub async fn serve_at(
     let store = Store::connect(url).await.expect("the store opens");
     let listener = tokio::net::TcpListener::bind(addr).await.expect("bind");
     let addr = listener.local_addr().expect("an address");
-    let state = AppState::new(store.clone(), settings, resolve);
+    let artifacts = Artifacts::open("memory://")
+        .await
+        .expect("an artifact store in memory");
+    let state = AppState::new(store.clone(), artifacts.clone(), settings, resolve);
     let (shutdown, stopped) = tokio::sync::oneshot::channel::<()>();
     let task = tokio::spawn(crate::serve(listener, state, async move {
         let _ = stopped.await;
@@ -124,6 +130,7 @@ pub async fn serve_at(
         anonymous: Client::new(&base, None),
         addr,
         store,
+        artifacts,
         shutdown,
         task,
     }

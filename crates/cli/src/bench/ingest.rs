@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use polab_api::{Client, ExecutionFilter, Role};
+use polab_server::artifacts::Artifacts;
 use polab_server::{Settings, Store};
 use serde_json::json;
 use tokio::sync::watch;
@@ -94,8 +95,10 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = Store::connect(&url).await?;
         let (_stop_tx, stop) = watch::channel(false);
+        let artifacts = Artifacts::open("memory://").await?;
+        let bind = "127.0.0.1:0".parse()?;
         let (addr, _server) =
-            start_server(store.clone(), "127.0.0.1:0".parse()?, Settings::default(), stop).await?;
+            start_server(store.clone(), artifacts, bind, Settings::default(), stop).await?;
         let base = format!("http://{addr}");
         let token = |role| {
             let store = store.clone();

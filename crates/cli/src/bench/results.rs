@@ -11,6 +11,7 @@ use polab_api::{
     Aggregation, Batch, ClaimRequest, Client, ExecutionFilter, Finish, MetricSpec, Outcome, Point,
     Role, TableRequest, XAxis,
 };
+use polab_server::artifacts::Artifacts;
 use polab_server::{Settings, Store};
 use serde_json::{Value, json};
 use tokio::sync::watch;
@@ -88,8 +89,10 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
         }
 
         let (_stop_tx, stop) = watch::channel(false);
+        let artifacts = Artifacts::open("memory://").await?;
+        let bind = "127.0.0.1:0".parse()?;
         let (addr, _server) =
-            start_server(store.clone(), "127.0.0.1:0".parse()?, Settings::default(), stop).await?;
+            start_server(store.clone(), artifacts, bind, Settings::default(), stop).await?;
         let token = polab_server::create_token(&store, Role::Worker, "bench").await?;
         let client = Client::new(&format!("http://{addr}"), Some(token.token));
 

@@ -21,7 +21,7 @@ use tokio::sync::watch;
 use self::compare::{Report, compare_table, measured, planned, unmatched};
 use self::entry::{Budget, Named};
 use self::numbers::ThesisNumbers;
-use crate::platform::{DatabaseArgs, local_workers, runtime, start_server, stop_signal, wait_for};
+use crate::platform::{ArtifactArgs, DatabaseArgs, local_workers, runtime, start_server, stop_signal, wait_for};
 
 /// The file of the thesis's numbers, beside the entries.
 pub const NUMBERS_FILE: &str = "numbers.toml";
@@ -45,6 +45,8 @@ pub struct ReproduceArgs {
     token: Option<Token>,
     #[command(flatten)]
     database: DatabaseArgs,
+    #[command(flatten)]
+    artifacts: ArtifactArgs,
     /// Workers of the embedded server (with `POLAB_THREADS=1`, one per core trains fastest).
     #[arg(long, default_value_t = 2)]
     workers: usize,
@@ -86,9 +88,11 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
             Some(url) => (Client::new(url, args.token.clone()), None),
             None => {
                 let store = args.database.open().await?;
+                let artifacts = args.artifacts.open(&args.database).await?;
                 let bind = ([127, 0, 0, 1], 0).into();
+                let settings = Settings::default();
                 let (addr, _server) =
-                    start_server(store.clone(), bind, Settings::default(), stop.clone()).await?;
+                    start_server(store.clone(), artifacts, bind, settings, stop.clone()).await?;
                 let base = format!("http://{addr}");
                 let token = polab_server::create_token(&store, Role::Submitter, "reproduce")
                     .await?

@@ -28,7 +28,8 @@ pub enum ApiError {
     /// 404: no such thing.
     #[error("{0}")]
     NotFound(String),
-    /// 409: the caller no longer holds the job's lease.
+    /// 409: the caller no longer holds the job's lease, or what it asks conflicts with jobs
+    /// that run.
     #[error("{0}")]
     Conflict(String),
     /// 413: the body is larger than the server accepts.
@@ -40,6 +41,9 @@ pub enum ApiError {
     /// 422: the request reads but is not valid.
     #[error("{0}")]
     Invalid(String),
+    /// 503: what the server relies on (the artifact store) failed: worth retrying.
+    #[error("{0}")]
+    Unavailable(String),
     /// 500: the server failed.
     #[error("internal error")]
     Internal(#[source] Source),
@@ -62,6 +66,7 @@ impl ApiError {
             Self::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -98,7 +103,7 @@ impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {
             StoreError::NotFound(m) => Self::NotFound(m),
-            StoreError::Fenced(m) => Self::Conflict(m),
+            StoreError::Fenced(m) | StoreError::Busy(m) => Self::Conflict(m),
             StoreError::Invalid(m) => Self::Invalid(m),
             e @ (StoreError::Database(_) | StoreError::Migrate(_) | StoreError::Corrupt(_)) => {
                 Self::internal(e)

@@ -17,6 +17,7 @@ use polab_api::ErrorBody;
 
 use crate::AppState;
 
+mod artifacts;
 mod auth;
 mod error;
 mod executions;
@@ -60,13 +61,20 @@ fn api_router() -> OpenApiRouter<AppState> {
             experiments::create_experiment,
             experiments::list_experiments
         ))
-        .routes(routes!(experiments::get_experiment))
+        .routes(routes!(
+            experiments::get_experiment,
+            artifacts::delete_experiment
+        ))
         .routes(routes!(experiments::experiment_jobs))
         .routes(routes!(experiments::cancel_experiment))
         .routes(routes!(jobs::claim))
         .routes(routes!(jobs::heartbeat))
         .routes(routes!(jobs::upload))
         .routes(routes!(jobs::finish))
+        .routes(routes!(artifacts::upload_artifact, artifacts::job_artifacts))
+        .routes(routes!(artifacts::get_artifact))
+        .routes(routes!(artifacts::execution_artifacts))
+        .routes(routes!(artifacts::execution_policy))
         .routes(routes!(jobs::start_run))
         .routes(routes!(executions::list_executions))
         .routes(routes!(results::aggregate))

@@ -22,13 +22,17 @@ fn meaning(status: StatusCode) -> &'static str {
         StatusCode::FORBIDDEN => "The token's role may not do this.",
         StatusCode::NOT_FOUND => "No such resource, or nothing to draw.",
         StatusCode::CONFLICT => {
-            "The attempt no longer holds the job (its lease ran out, or it ended)."
+            "The attempt no longer holds the job (its lease ran out, or it ended), or the \
+             request conflicts with jobs that run."
         }
         StatusCode::PAYLOAD_TOO_LARGE => "The body is larger than the server accepts.",
         StatusCode::UNSUPPORTED_MEDIA_TYPE => "The body is not sent as `application/json`.",
         StatusCode::UNPROCESSABLE_ENTITY => {
             "Well formed but invalid: a value out of its bounds, an unknown name, or a training \
              configuration that the agents refuse."
+        }
+        StatusCode::SERVICE_UNAVAILABLE => {
+            "The artifact store failed or cannot be reached: worth retrying."
         }
         _ => "The server failed on this request.",
     }
@@ -83,4 +87,6 @@ error_groups! {
     Leased => [CONFLICT];
     /// A chart: some execution must hold a point of its metric.
     Empty => [NOT_FOUND];
+    /// Reads or writes the artifact store.
+    Stored => [SERVICE_UNAVAILABLE];
 }

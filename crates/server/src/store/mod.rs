@@ -23,6 +23,7 @@ use crate::changes::Changes;
 use sqlx::any::AnyPoolOptions;
 
 mod aggregate;
+mod artifacts;
 mod experiments;
 mod ingest;
 mod queries;
@@ -32,6 +33,7 @@ mod sql;
 mod tokens;
 
 pub use aggregate::GroupFigures;
+pub use artifacts::{Located, experiment_prefix};
 pub use queue::Expired;
 pub use sql::Dialect;
 pub(crate) use tokens::ATTEMPT_PREFIX;
@@ -55,6 +57,9 @@ pub enum StoreError {
     /// The request is not valid.
     #[error("{0}")]
     Invalid(String),
+    /// The request conflicts with what is running (an experiment with running jobs).
+    #[error("{0}")]
+    Busy(String),
     /// A stored value could not be read back.
     #[error("corrupt record: {0}")]
     Corrupt(String),

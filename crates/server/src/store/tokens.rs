@@ -10,10 +10,7 @@ use super::{Result, Store, now_ms, parse};
 /// The hash a token is stored by. Tokens are 256 random bits, so a fast hash suffices: there is
 /// no password to guess, and a slow hash would only slow every request.
 pub fn hash_token(secret: &str) -> String {
-    Sha256::digest(secret.as_bytes())
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    format!("{:x}", Sha256::digest(secret.as_bytes()))
 }
 
 /// The prefix of an attempt's token, which is looked up among the running attempts rather than
