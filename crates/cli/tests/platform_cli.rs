@@ -7,11 +7,15 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use futures_util::StreamExt;
 use polab_api::{
-    Client, ExecutionFilter, ExecutionId, ExecutionState, ExperimentId, JobState, Role,
+    ArtifactKind, ArtifactUpload, Client, ExecutionFilter, ExecutionId, ExecutionState,
+    ExperimentId, JobState, Role,
 };
 use polab_server::Settings;
-use polab_server::testing::{TestServer, database, serve, serve_at};
+use polab_server::artifacts::Artifacts;
+use polab_server::testing::{TestServer, database, serve, serve_at, serve_with};
+use sha2::Digest;
 use reqwest::StatusCode;
 use serde_json::Value;
 
@@ -189,58 +193,79 @@ async fn assert_complete(client: &Client, execution: ExecutionId) {
     assert_eq!(last.step, [3000]);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_worker_killed_mid_job_loses_its_lease_and_another_finishes_the_job() {
-    let (s, _db) = platform(Duration::from_millis(1500)).await;
+/// The machine is gone: a worker SIGKILLed mid-job with its work directory deleted. The job's
+/// newest checkpoint in the store is then cut short; the worker that takes the job over skips
+/// it for the one before, resumes from that, and its execution holds the whole run. The lost
+/// attempt can no longer upload, and `polab eval` on the final policy replays the execution's
+/// final test return.
+async fn resume_on_another_machine(artifacts: Artifacts) {
+    let db = database(polab_server::Dialect::Sqlite).await;
+    let settings = Settings {
+        lease: Duration::from_millis(1500),
+        ..Settings::default()
+    };
+    let addr = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let resolve = Arc::new(polab_agents::resolve_config);
+    let s = serve_with(&db.url, addr, artifacts.clone(), settings, resolve).await;
     let token = worker_token(&s).await;
-    let file = tempfile::NamedTempFile::new().expect("a file");
-    std::fs::write(file.path(), TINY).expect("write");
-    let submitted = Command::new(POLAB)
-        .arg("submit")
-        .arg(file.path())
-        .args(["--server", &s.url()])
-        .env(
-            "POLAB_TOKEN",
-            polab_server::create_token(&s.store, Role::Submitter, "t")
-                .await
-                .expect("t")
-                .token
-                .expose(),
-        )
-        .output()
-        .expect("polab submit");
-    let stdout = String::from_utf8_lossy(&submitted.stdout);
-    assert!(
-        submitted.status.success(),
-        "{stdout} {}",
-        String::from_utf8_lossy(&submitted.stderr)
-    );
-    assert!(
-        stdout.contains("experiment 1 `tiny`: 1 jobs queued"),
-        "{stdout}"
-    );
-    let experiment = ExperimentId(1);
+    let experiment = submit_tiny(&s).await;
+    let job = s.anonymous.jobs(experiment).await.expect("jobs")[0].id;
+    let checkpoints = || async {
+        s.anonymous
+            .job_artifacts(job, Some(ArtifactKind::Checkpoint))
+            .await
+            .expect("artifacts")
+    };
 
     let dirs = tempfile::tempdir().expect("dirs");
     let mut a = worker(&s.url(), &token, &dirs.path().join("a"), "a", false);
-    first_epoch(&s.anonymous, experiment).await;
+    until("two checkpoints in the store", Duration::from_secs(60), || async {
+        checkpoints().await.len() >= 2
+    })
+    .await;
     a.0.kill().expect("SIGKILL");
+    let _ = a.0.wait();
+    std::fs::remove_dir_all(dirs.path().join("a")).expect("the machine's disk is gone");
     until(
         "the job to be queued again",
         Duration::from_secs(30),
         || async { s.anonymous.jobs(experiment).await.expect("jobs")[0].state == JobState::Queued },
     )
     .await;
-    // Another machine (no checkpoint of its own) takes the job over and trains it from scratch.
+
+    // The newest checkpoint is cut short in the store, as a failing disk or a partial copy
+    // would leave it.
+    let stored = checkpoints().await;
+    let (newest, previous) = (&stored[0], &stored[1]);
+    let key = s.store.artifact(newest.id).await.expect("its record").key;
+    let whole = artifacts
+        .get(&key)
+        .await
+        .expect("the object")
+        .map(|chunk| chunk.expect("a chunk").to_vec())
+        .concat()
+        .await;
+    let cut = whole[..whole.len() / 2].to_vec();
+    artifacts
+        .put(&key, futures_util::stream::iter([Ok::<_, std::io::Error>(cut.into())]))
+        .await
+        .expect("overwritten");
+
+    // The lost attempt is fenced out of the store.
+    let late = ArtifactUpload {
+        attempt: 1,
+        kind: ArtifactKind::Checkpoint,
+        step: 9999,
+        sha256: format!("{:x}", sha2::Sha256::digest(b"late")),
+    };
+    let refused = s
+        .worker
+        .upload_artifact(job, &late, b"late".to_vec().into())
+        .await;
+    assert_eq!(refused.expect_err("fenced").status(), Some(StatusCode::CONFLICT));
+
     let mut b = worker(&s.url(), &token, &dirs.path().join("b"), "b", true);
     assert!(wait_exit(&mut b, Duration::from_secs(120)).success());
-
-    let status = Command::new(POLAB)
-        .args(["status", "1", "--server", &s.url()])
-        .output()
-        .expect("polab status");
-    let status = String::from_utf8_lossy(&status.stdout);
-    assert!(status.contains("succeeded 1"), "{status}");
     let runs = executions(&s.anonymous, experiment).await;
     let states: Vec<_> = runs
         .iter()
@@ -254,6 +279,97 @@ async fn a_worker_killed_mid_job_loses_its_lease_and_another_finishes_the_job() 
         ]
     );
     assert_complete(&s.anonymous, runs[1].id).await;
+    let events = s.anonymous.events(runs[1].id).await.expect("events");
+    let noted = |kind: &str| {
+        events
+            .iter()
+            .find(|e| e.body["event"] == kind)
+            .map(|e| e.body["artifact"].as_i64())
+    };
+    assert_eq!(noted("skipped_checkpoint"), Some(Some(newest.id.0)));
+    assert_eq!(noted("restored"), Some(Some(previous.id.0)));
+    let resumed_at = events
+        .iter()
+        .filter(|e| e.body["event"] == "started")
+        .filter_map(|e| e.body["step"].as_u64())
+        .max();
+    assert_eq!(resumed_at, Some(previous.step), "resumed from the previous checkpoint");
+
+    // The final policy, downloaded by `polab eval`, plays the final evaluation again.
+    let out = Command::new(POLAB)
+        .args(["eval", "--json", "--policy"])
+        .arg(format!("{}/api/executions/{}/policy", s.url(), runs[1].id))
+        .output()
+        .expect("polab eval");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let final_return = s
+        .anonymous
+        .series(runs[1].id, "final/test/return")
+        .await
+        .expect("final")
+        .value[0];
+    assert_eq!(summary["return"]["mean"].as_f64(), Some(final_return), "{summary}");
+    assert_eq!(summary["episodes"], 2);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_resumes_on_another_machine_from_a_local_store() {
+    let dir = tempfile::tempdir().expect("a directory");
+    let store = dir.path().join("artifacts").display().to_string();
+    resume_on_another_machine(Artifacts::open(&store).await.expect("a local store")).await;
+}
+
+/// moto's S3 server (from the tests' virtualenv, `POLAB_PYTHON`) on a free port, with a bucket.
+struct Moto {
+    process: Worker,
+    endpoint: String,
+}
+
+fn moto() -> Moto {
+    let python = std::env::var("POLAB_PYTHON")
+        .expect("POLAB_PYTHON must name the tests' Python, with moto[server]: run scripts/test");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let server = Path::new(&python).with_file_name("moto_server");
+    let process = Command::new(&server)
+        .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{} starts: {e}", server.display()));
+    Moto {
+        process: Worker(process),
+        endpoint: format!("http://127.0.0.1:{port}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_resumes_on_another_machine_from_an_s3_store() {
+    let moto = moto();
+    let http = reqwest::Client::new();
+    until("moto to answer", Duration::from_secs(30), || async {
+        http.put(format!("{}/polab-test", moto.endpoint))
+            .send()
+            .await
+            .is_ok_and(|r| r.status().is_success())
+    })
+    .await;
+    let options = [
+        ("aws_endpoint", moto.endpoint.as_str()),
+        ("aws_allow_http", "true"),
+        ("aws_access_key_id", "test"),
+        ("aws_secret_access_key", "test"),
+        ("aws_region", "us-east-1"),
+    ]
+    .map(|(k, v)| (k.to_owned(), v.to_owned()));
+    let artifacts = Artifacts::open_with("s3://polab-test/runs", options)
+        .await
+        .expect("the bucket opens");
+    resume_on_another_machine(artifacts).await;
+    drop(moto.process);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

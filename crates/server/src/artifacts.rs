@@ -12,6 +12,7 @@
 
 use std::path::Path as FsPath;
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::Bytes;
 use futures_util::stream::{BoxStream, Stream, StreamExt};
@@ -40,6 +41,10 @@ pub enum ArtifactsError {
     Body(String),
 }
 
+/// How long the check at opening may take: the store's client retries a server it cannot
+/// reach for minutes, which would hide a wrong endpoint behind a server that seems to hang.
+const PROBE_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// Parts of a multipart upload in flight at once.
 const CONCURRENT_PARTS: usize = 4;
 
@@ -60,16 +65,26 @@ pub struct Stored {
 }
 
 impl Artifacts {
-    /// Opens the store at `url` and checks that it can write, read and delete there: a
-    /// misconfigured or unreachable store is an error now, not at the first upload.
+    /// Opens the store at `url`, configured from the environment, and checks that it can write,
+    /// read and delete there: a misconfigured or unreachable store is an error now, not at the
+    /// first upload.
     pub async fn open(url: &str) -> Result<Self, ArtifactsError> {
+        Self::open_with(url, std::env::vars()).await
+    }
+
+    /// As [`Artifacts::open`], configured by `options` (`object_store`'s keys, such as
+    /// `aws_endpoint`) instead of the environment.
+    pub async fn open_with(
+        url: &str,
+        options: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, ArtifactsError> {
         let config = |reason: String| ArtifactsError::Config {
             url: url.to_owned(),
             reason,
         };
         let store: Arc<dyn ObjectStore> = match url::Url::parse(url) {
             Ok(parsed) if parsed.scheme() != "file" && parsed.scheme().len() > 1 => {
-                let (store, prefix) = object_store::parse_url_opts(&parsed, std::env::vars())
+                let (store, prefix) = object_store::parse_url_opts(&parsed, options)
                     .map_err(|e| config(e.to_string()))?;
                 if prefix.as_ref().is_empty() {
                     Arc::from(store)
@@ -93,8 +108,14 @@ impl Artifacts {
             store,
             url: url.to_owned(),
         };
-        artifacts.probe().await.map_err(|e| config(e.to_string()))?;
-        Ok(artifacts)
+        match tokio::time::timeout(PROBE_TIMEOUT, artifacts.probe()).await {
+            Ok(Ok(())) => Ok(artifacts),
+            Ok(Err(e)) => Err(config(e.to_string())),
+            Err(_) => Err(config(format!(
+                "no answer within {} s (is it reachable, and its endpoint right?)",
+                PROBE_TIMEOUT.as_secs()
+            ))),
+        }
     }
 
     /// The default store beside a database: a directory `artifacts` next to a SQLite file,

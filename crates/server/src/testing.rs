@@ -75,7 +75,7 @@ pub struct TestServer {
     pub addr: SocketAddr,
     /// Its store.
     pub store: Store,
-    /// Its artifact store (in memory).
+    /// Its artifact store.
     pub artifacts: Artifacts,
     /// A client with a worker token.
     pub worker: Client,
@@ -96,19 +96,30 @@ impl TestServer {
     }
 }
 
-/// Starts a server over `url` on `addr` (port 0: a free one).
+/// Starts a server over `url` on `addr` (port 0: a free one), its artifacts in memory.
 pub async fn serve_at(
     url: &str,
     addr: SocketAddr,
     settings: Settings,
     resolve: Resolver,
 ) -> TestServer {
-    let store = Store::connect(url).await.expect("the store opens");
-    let listener = tokio::net::TcpListener::bind(addr).await.expect("bind");
-    let addr = listener.local_addr().expect("an address");
     let artifacts = Artifacts::open("memory://")
         .await
         .expect("an artifact store in memory");
+    serve_with(url, addr, artifacts, settings, resolve).await
+}
+
+/// Starts a server over `url` on `addr`, its artifacts in `artifacts`.
+pub async fn serve_with(
+    url: &str,
+    addr: SocketAddr,
+    artifacts: Artifacts,
+    settings: Settings,
+    resolve: Resolver,
+) -> TestServer {
+    let store = Store::connect(url).await.expect("the store opens");
+    let listener = tokio::net::TcpListener::bind(addr).await.expect("bind");
+    let addr = listener.local_addr().expect("an address");
     let state = AppState::new(store.clone(), artifacts.clone(), settings, resolve);
     let (shutdown, stopped) = tokio::sync::oneshot::channel::<()>();
     let task = tokio::spawn(crate::serve(listener, state, async move {
