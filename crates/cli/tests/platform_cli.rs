@@ -413,6 +413,37 @@ async fn sigterm_hands_the_job_back_and_it_resumes_from_the_checkpoint() {
     assert!(grace < Duration::from_secs(20), "{grace:?}");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_exits_once_the_queue_has_stayed_empty_for_its_idle_time() {
+    let (s, _db) = platform(Duration::from_secs(10)).await;
+    let token = worker_token(&s).await;
+    let dir = tempfile::tempdir().expect("dir");
+    let started = Instant::now();
+    let mut w = worker_with(&s.url(), &token, dir.path(), "w", &["--exit-when-idle", "1.5"]);
+    // A job that arrives while it waits is trained, and the idle time starts again after it.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let experiment = submit_tiny(&s).await;
+    let status = wait_exit(&mut w, Duration::from_secs(120));
+    let idle = started.elapsed();
+    assert!(status.success(), "{status}");
+    assert_eq!(
+        s.anonymous.jobs(experiment).await.expect("jobs")[0].state,
+        JobState::Succeeded
+    );
+    let runs = executions(&s.anonymous, experiment).await;
+    let ended = runs[0].ended_at.expect("ended") - runs[0].started_at;
+    assert!(
+        idle >= Duration::from_millis(ended as u64 + 1500),
+        "exited {idle:?} after start, the job took {ended} ms"
+    );
+    let bad = Command::new(POLAB)
+        .args(["work", "--server", &s.url(), "--exit-when-idle=-1"])
+        .output()
+        .expect("polab work");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--exit-when-idle"));
+}
+
 /// An experiment whose jobs run `sh -c script`.
 async fn submit_script(s: &TestServer, script: &str, seeds: &[u64]) -> ExperimentId {
     let spec = polab_server::testing::spec(serde_json::json!({
