@@ -74,10 +74,12 @@ pub struct ArtifactUpload {
     /// The attempt uploading; an attempt that no longer holds the job is refused (409).
     pub attempt: u32,
     /// What it holds.
+    #[param(inline)]
     pub kind: ArtifactKind,
     /// The environment step the run had reached.
     pub step: u64,
     /// The SHA-256 of the bytes sent, hex: a body that does not match is refused (422).
+    #[param(pattern = "^[0-9a-fA-F]{64}$")]
     pub sha256: String,
 }
 
@@ -86,6 +88,7 @@ pub struct ArtifactUpload {
 #[into_params(parameter_in = Query)]
 pub struct ArtifactQuery {
     /// Only this kind.
+    #[param(inline)]
     pub kind: Option<ArtifactKind>,
 }
 

@@ -7,10 +7,11 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::{
-    Artifact, ArtifactId, ArtifactKind, ArtifactUpload, PolicyQuery, Aggregation, Batch, BatchResponse, Chart, ClaimRequest, ClaimResponse, ErrorBody, Execution,
-    ExecutionDetail, ExecutionFilter, ExecutionId, Experiment, ExperimentId, ExperimentSpec,
-    Finish, Format, GroupSeries, Health, Heartbeat, HeartbeatResponse, Job, JobId, NewToken, Page,
-    RunEvent, RunRequest, RunStarted, Series, SummaryTable, TableRequest, Token, TokenRequest,
+    Aggregation, Artifact, ArtifactId, ArtifactKind, ArtifactUpload, Batch, BatchResponse, Chart,
+    ClaimRequest, ClaimResponse, ErrorBody, Execution, ExecutionDetail, ExecutionFilter,
+    ExecutionId, Experiment, ExperimentId, ExperimentSpec, Finish, Format, GroupSeries, Health,
+    Heartbeat, HeartbeatResponse, Job, JobId, NewToken, Page, PolicyQuery, RunEvent, RunRequest,
+    RunStarted, Series, SummaryTable, TableRequest, Token, TokenRequest,
 };
 
 /// Why a call failed.
@@ -359,8 +360,11 @@ impl Client {
         id: ArtifactId,
         out: &mut impl std::io::Write,
     ) -> Result<u64, ClientError> {
-        self.download(self.request(reqwest::Method::GET, &format!("/api/artifacts/{id}")), out)
-            .await
+        self.download(
+            self.request(reqwest::Method::GET, &format!("/api/artifacts/{id}")),
+            out,
+        )
+        .await
     }
 
     /// `GET /api/executions/{id}/policy`: the execution's latest policy, or the one at `step`,

@@ -94,9 +94,8 @@ fn evaluate(args: &EvalArgs, scratch: &Path) -> anyhow::Result<()> {
         .device()
         .map_err(anyhow::Error::msg)?;
     let registry = Registry::standard();
-    let mut trainer =
-        Trainer::for_policy(&dir, args.seed, args.env.as_deref(), &registry, &device)
-            .context("loading the policy")?;
+    let mut trainer = Trainer::for_policy(&dir, args.seed, args.env.as_deref(), &registry, &device)
+        .context("loading the policy")?;
     let episodes = args
         .episodes
         .unwrap_or(trainer.config().final_eval_episodes);

@@ -15,9 +15,9 @@ use polab_api::{
 use polab_server::Settings;
 use polab_server::artifacts::Artifacts;
 use polab_server::testing::{TestServer, database, serve, serve_at, serve_with};
-use sha2::Digest;
 use reqwest::StatusCode;
 use serde_json::Value;
+use sha2::Digest;
 
 const POLAB: &str = env!("CARGO_BIN_EXE_polab");
 
@@ -219,9 +219,11 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
 
     let dirs = tempfile::tempdir().expect("dirs");
     let mut a = worker(&s.url(), &token, &dirs.path().join("a"), "a", false);
-    until("two checkpoints in the store", Duration::from_secs(60), || async {
-        checkpoints().await.len() >= 2
-    })
+    until(
+        "two checkpoints in the store",
+        Duration::from_secs(60),
+        || async { checkpoints().await.len() >= 2 },
+    )
     .await;
     a.0.kill().expect("SIGKILL");
     let _ = a.0.wait();
@@ -247,7 +249,10 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         .await;
     let cut = whole[..whole.len() / 2].to_vec();
     artifacts
-        .put(&key, futures_util::stream::iter([Ok::<_, std::io::Error>(cut.into())]))
+        .put(
+            &key,
+            futures_util::stream::iter([Ok::<_, std::io::Error>(cut.into())]),
+        )
         .await
         .expect("overwritten");
 
@@ -262,7 +267,10 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         .worker
         .upload_artifact(job, &late, b"late".to_vec().into())
         .await;
-    assert_eq!(refused.expect_err("fenced").status(), Some(StatusCode::CONFLICT));
+    assert_eq!(
+        refused.expect_err("fenced").status(),
+        Some(StatusCode::CONFLICT)
+    );
 
     let mut b = worker(&s.url(), &token, &dirs.path().join("b"), "b", true);
     assert!(wait_exit(&mut b, Duration::from_secs(120)).success());
@@ -293,7 +301,11 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         .filter(|e| e.body["event"] == "started")
         .filter_map(|e| e.body["step"].as_u64())
         .max();
-    assert_eq!(resumed_at, Some(previous.step), "resumed from the previous checkpoint");
+    assert_eq!(
+        resumed_at,
+        Some(previous.step),
+        "resumed from the previous checkpoint"
+    );
 
     // The final policy, downloaded by `polab eval`, plays the final evaluation again.
     let out = Command::new(POLAB)
@@ -301,7 +313,11 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         .arg(format!("{}/api/executions/{}/policy", s.url(), runs[1].id))
         .output()
         .expect("polab eval");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let summary: Value = serde_json::from_slice(&out.stdout).expect("JSON");
     let final_return = s
         .anonymous
@@ -309,7 +325,11 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         .await
         .expect("final")
         .value[0];
-    assert_eq!(summary["return"]["mean"].as_f64(), Some(final_return), "{summary}");
+    assert_eq!(
+        summary["return"]["mean"].as_f64(),
+        Some(final_return),
+        "{summary}"
+    );
     assert_eq!(summary["episodes"], 2);
 }
 
@@ -419,7 +439,13 @@ async fn a_worker_exits_once_the_queue_has_stayed_empty_for_its_idle_time() {
     let token = worker_token(&s).await;
     let dir = tempfile::tempdir().expect("dir");
     let started = Instant::now();
-    let mut w = worker_with(&s.url(), &token, dir.path(), "w", &["--exit-when-idle", "1.5"]);
+    let mut w = worker_with(
+        &s.url(),
+        &token,
+        dir.path(),
+        "w",
+        &["--exit-when-idle", "1.5"],
+    );
     // A job that arrives while it waits is trained, and the idle time starts again after it.
     tokio::time::sleep(Duration::from_millis(500)).await;
     let experiment = submit_tiny(&s).await;

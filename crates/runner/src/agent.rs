@@ -223,7 +223,10 @@ async fn upload_snapshots(
         let mut tries = 0;
         loop {
             match send_snapshot(&client, &claim, &snapshot).await {
-                Ok(()) => break,
+                Ok(uploaded) => {
+                    let _ = notes.send(uploaded);
+                    break;
+                }
                 Err(e) if e.status() == Some(reqwest::StatusCode::CONFLICT) => {
                     tracing::warn!(job = %claim.job_id, error = %e, "the server refused an artifact");
                     reason.store(STOP_LOST, Ordering::Relaxed);
@@ -263,18 +266,35 @@ async fn upload_snapshots(
     }
 }
 
-/// Packs a snapshot and uploads its checkpoint, then its policy.
-async fn send_snapshot(client: &Client, claim: &Claim, snapshot: &Snapshot) -> Result<(), ClientError> {
+/// Packs a snapshot and uploads its checkpoint, then its policy; answers an event that says
+/// what was stored and how long packing and sending took.
+async fn send_snapshot(
+    client: &Client,
+    claim: &Claim,
+    snapshot: &Snapshot,
+) -> Result<Value, ClientError> {
+    let started = std::time::Instant::now();
     let frozen = snapshot.clone();
     let packed = tokio::task::spawn_blocking(move || artifacts::pack_snapshot(&frozen))
         .await
         .map_err(std::io::Error::other)
         .and_then(|packed| packed)
         .map_err(ClientError::Write)?;
+    let packing = started.elapsed().as_secs_f64();
+    let mut stored = Vec::new();
     for artifact in &packed {
-        artifacts::upload(client, claim.job_id, claim.attempt, snapshot.step, artifact).await?;
+        let sent = std::time::Instant::now();
+        let artifact =
+            artifacts::upload(client, claim.job_id, claim.attempt, snapshot.step, artifact).await?;
+        stored.push(json!({
+            "kind": artifact.kind, "artifact": artifact.id, "bytes": artifact.size,
+            "seconds": sent.elapsed().as_secs_f64(),
+        }));
     }
-    Ok(())
+    Ok(json!({
+        "event": "uploaded", "step": snapshot.step, "packing_seconds": packing,
+        "artifacts": stored,
+    }))
 }
 
 /// Trains the claimed job in `dir` until it ends or `reason` asks it to stop, uploading as it

@@ -119,7 +119,9 @@ pub(crate) fn pack_snapshot(snapshot: &Snapshot) -> std::io::Result<[Packed; 2]>
         .map(|n| (n.to_string(), checkpoint.join(n)))
         .collect();
     let tar = |kind: ArtifactKind, files: &[(String, PathBuf)]| -> std::io::Result<Packed> {
-        let path = snapshot.dir.with_extension(format!("{}.tar", kind.as_str()));
+        let path = snapshot
+            .dir
+            .with_extension(format!("{}.tar", kind.as_str()));
         let sha256 = pack(&path, files)?;
         Ok(Packed { kind, path, sha256 })
     };
@@ -181,11 +183,16 @@ pub(crate) fn local_checkpoint_step(dir: &Path) -> Option<u64> {
 /// corrupt, and the one restored.
 pub(crate) async fn restore(client: &Client, job: JobId, dir: &Path) -> Vec<Value> {
     let mut notes = Vec::new();
-    let stored = match client.job_artifacts(job, Some(ArtifactKind::Checkpoint)).await {
+    let stored = match client
+        .job_artifacts(job, Some(ArtifactKind::Checkpoint))
+        .await
+    {
         Ok(stored) => stored,
         Err(e) => {
             tracing::warn!(%job, error = %e, "cannot list the job's checkpoints");
-            notes.push(json!({"event": "artifact_error", "action": "listing", "error": e.to_string()}));
+            notes.push(
+                json!({"event": "artifact_error", "action": "listing", "error": e.to_string()}),
+            );
             return notes;
         }
     };
@@ -197,7 +204,9 @@ pub(crate) async fn restore(client: &Client, job: JobId, dir: &Path) -> Vec<Valu
         match fetch(client, &artifact, dir).await {
             Ok(()) => {
                 tracing::info!(%job, step = artifact.step, "restored the checkpoint from the store");
-                notes.push(json!({"event": "restored", "artifact": artifact.id, "step": artifact.step}));
+                notes.push(
+                    json!({"event": "restored", "artifact": artifact.id, "step": artifact.step}),
+                );
                 break;
             }
             Err(why) => {

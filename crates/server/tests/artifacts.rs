@@ -38,7 +38,9 @@ async fn upload(
 }
 
 fn body(step: u64) -> Vec<u8> {
-    format!("checkpoint at step {step}: ").repeat(1000).into_bytes()
+    format!("checkpoint at step {step}: ")
+        .repeat(1000)
+        .into_bytes()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -53,19 +55,44 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
         let claim = next_claim(&s, "w").await.expect("a claim");
 
         // A body that is not what its hash says is refused, and nothing is kept.
-        let refused = upload(&s, &claim, ArtifactKind::Checkpoint, 100, &body(100), &sha256(b"x"))
-            .await.expect_err("a wrong hash");
-        assert_eq!(refused.status(), Some(StatusCode::UNPROCESSABLE_ENTITY), "{dialect:?}");
-        assert!(refused.to_string().contains("nothing was stored"), "{refused}");
+        let refused = upload(
+            &s,
+            &claim,
+            ArtifactKind::Checkpoint,
+            100,
+            &body(100),
+            &sha256(b"x"),
+        )
+        .await
+        .expect_err("a wrong hash");
+        assert_eq!(
+            refused.status(),
+            Some(StatusCode::UNPROCESSABLE_ENTITY),
+            "{dialect:?}"
+        );
+        assert!(
+            refused.to_string().contains("nothing was stored"),
+            "{refused}"
+        );
         let bad = upload(&s, &claim, ArtifactKind::Checkpoint, 100, b"x", "abc").await;
-        assert_eq!(bad.expect_err("no hash").status(), Some(StatusCode::UNPROCESSABLE_ENTITY));
+        assert_eq!(
+            bad.expect_err("no hash").status(),
+            Some(StatusCode::UNPROCESSABLE_ENTITY)
+        );
 
         let mut stored = Vec::new();
         for step in [100, 200, 300] {
             let bytes = body(step);
-            let artifact = upload(&s, &claim, ArtifactKind::Checkpoint, step, &bytes, &sha256(&bytes))
-                .await
-                .expect("stored");
+            let artifact = upload(
+                &s,
+                &claim,
+                ArtifactKind::Checkpoint,
+                step,
+                &bytes,
+                &sha256(&bytes),
+            )
+            .await
+            .expect("stored");
             assert_eq!((artifact.step, artifact.size), (step, bytes.len() as u64));
             assert_eq!(artifact.execution_id, claim.execution_id);
             stored.push(artifact);
@@ -78,8 +105,14 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
             .expect("listed");
         let steps: Vec<u64> = listed.iter().map(|a| a.step).collect();
         assert_eq!(steps, [300, 200], "{dialect:?}");
-        let gone = s.anonymous.download_artifact(stored[0].id, &mut Vec::new()).await;
-        assert_eq!(gone.expect_err("pruned").status(), Some(StatusCode::NOT_FOUND));
+        let gone = s
+            .anonymous
+            .download_artifact(stored[0].id, &mut Vec::new())
+            .await;
+        assert_eq!(
+            gone.expect_err("pruned").status(),
+            Some(StatusCode::NOT_FOUND)
+        );
 
         // Downloads are whole, and carry their hash.
         let mut bytes = Vec::new();
@@ -100,9 +133,16 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
         // Policies: the latest, or one by step.
         for step in [200, 300] {
             let bytes = format!("policy {step}").into_bytes();
-            upload(&s, &claim, ArtifactKind::Policy, step, &bytes, &sha256(&bytes))
-                .await
-                .expect("a policy");
+            upload(
+                &s,
+                &claim,
+                ArtifactKind::Policy,
+                step,
+                &bytes,
+                &sha256(&bytes),
+            )
+            .await
+            .expect("a policy");
         }
         let mut latest = Vec::new();
         s.anonymous
@@ -120,7 +160,10 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
             .anonymous
             .download_policy(claim.execution_id, Some(250), &mut Vec::new())
             .await;
-        assert_eq!(missing.expect_err("none at 250").status(), Some(StatusCode::NOT_FOUND));
+        assert_eq!(
+            missing.expect_err("none at 250").status(),
+            Some(StatusCode::NOT_FOUND)
+        );
         let all = s
             .anonymous
             .execution_artifacts(claim.execution_id)
@@ -131,8 +174,19 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
         // An attempt that no longer holds the job cannot upload: here, once it has ended.
         finish(&s, &claim, Outcome::Released).await;
         let bytes = body(400);
-        let late = upload(&s, &claim, ArtifactKind::Checkpoint, 400, &bytes, &sha256(&bytes)).await;
-        assert_eq!(late.expect_err("fenced").status(), Some(StatusCode::CONFLICT));
+        let late = upload(
+            &s,
+            &claim,
+            ArtifactKind::Checkpoint,
+            400,
+            &bytes,
+            &sha256(&bytes),
+        )
+        .await;
+        assert_eq!(
+            late.expect_err("fenced").status(),
+            Some(StatusCode::CONFLICT)
+        );
         let steps: Vec<u64> = s
             .anonymous
             .job_artifacts(claim.job_id, Some(ArtifactKind::Checkpoint))
@@ -160,30 +214,67 @@ async fn deleting_an_experiment_waits_for_its_jobs_and_takes_its_artifacts() {
         let claim = next_claim(&s, "w").await.expect("a claim");
         let other = next_claim(&s, "w").await.expect("another claim");
         let bytes = body(100);
-        let mine = upload(&s, &claim, ArtifactKind::Checkpoint, 100, &bytes, &sha256(&bytes))
-            .await
-            .expect("stored");
-        let theirs = upload(&s, &other, ArtifactKind::Checkpoint, 100, &bytes, &sha256(&bytes))
-            .await
-            .expect("stored");
+        let mine = upload(
+            &s,
+            &claim,
+            ArtifactKind::Checkpoint,
+            100,
+            &bytes,
+            &sha256(&bytes),
+        )
+        .await
+        .expect("stored");
+        let theirs = upload(
+            &s,
+            &other,
+            ArtifactKind::Checkpoint,
+            100,
+            &bytes,
+            &sha256(&bytes),
+        )
+        .await
+        .expect("stored");
 
         let busy = admin.delete_experiment(experiment.id).await;
-        assert_eq!(busy.expect_err("running").status(), Some(StatusCode::CONFLICT), "{dialect:?}");
+        assert_eq!(
+            busy.expect_err("running").status(),
+            Some(StatusCode::CONFLICT),
+            "{dialect:?}"
+        );
         let submitter = s.submitter.delete_experiment(experiment.id).await;
-        assert_eq!(submitter.expect_err("not admin").status(), Some(StatusCode::FORBIDDEN));
+        assert_eq!(
+            submitter.expect_err("not admin").status(),
+            Some(StatusCode::FORBIDDEN)
+        );
 
         finish(&s, &claim, Outcome::Succeeded).await;
-        admin.delete_experiment(experiment.id).await.expect("deleted");
+        admin
+            .delete_experiment(experiment.id)
+            .await
+            .expect("deleted");
         let gone = s.anonymous.experiment(experiment.id).await;
-        assert_eq!(gone.expect_err("deleted").status(), Some(StatusCode::NOT_FOUND));
-        let object = s.anonymous.download_artifact(mine.id, &mut Vec::new()).await;
-        assert_eq!(object.expect_err("deleted").status(), Some(StatusCode::NOT_FOUND));
+        assert_eq!(
+            gone.expect_err("deleted").status(),
+            Some(StatusCode::NOT_FOUND)
+        );
+        let object = s
+            .anonymous
+            .download_artifact(mine.id, &mut Vec::new())
+            .await;
+        assert_eq!(
+            object.expect_err("deleted").status(),
+            Some(StatusCode::NOT_FOUND)
+        );
         let page = s
             .anonymous
             .executions(&polab_api::ExecutionFilter::default())
             .await
             .expect("executions");
-        assert_eq!(page.items.len(), 1, "the other experiment's execution stays");
+        assert_eq!(
+            page.items.len(),
+            1,
+            "the other experiment's execution stays"
+        );
         assert_eq!(page.items[0].experiment_id, kept.id);
         let mut still = Vec::new();
         s.anonymous
@@ -219,6 +310,8 @@ async fn a_store_that_cannot_be_written_is_an_error_at_once() {
         .expect_err("unreachable");
     assert!(e.to_string().contains("s3://no-server/polab"), "{e}");
     assert!(started.elapsed() < Duration::from_secs(60));
-    let e = Artifacts::open("nosuch://bucket").await.expect_err("unknown scheme");
+    let e = Artifacts::open("nosuch://bucket")
+        .await
+        .expect_err("unknown scheme");
     assert!(e.to_string().contains("nosuch://bucket"), "{e}");
 }

@@ -34,8 +34,13 @@ fn every_operation_lists_the_errors_it_can_answer_each_with_the_error_body() {
         if path.contains('{') {
             needed.extend(["400", "404"]);
         }
-        if op.get("requestBody").is_some() {
-            needed.extend(["400", "413", "415", "422"]);
+        match op["requestBody"]["content"].as_object() {
+            Some(content) if content.contains_key("application/json") => {
+                needed.extend(["400", "413", "415", "422"]);
+            }
+            // An artifact streams in, unbounded, as bytes that must match their hash.
+            Some(_) => needed.extend(["400", "422"]),
+            None => {}
         }
         if params.iter().any(|p| p["in"] == "query") {
             needed.extend(["400", "422"]);
@@ -82,8 +87,11 @@ fn query_parameters_are_in_the_query_and_the_metric_is_required() {
                 param["in"], place,
                 "{method} {path}: `{name}` in the {place}"
             );
-            let required =
-                in_path || name == "metric" || (path.ends_with("/series") && name == "name");
+            let upload = method == "post" && path.ends_with("/artifacts");
+            let required = in_path
+                || name == "metric"
+                || (path.ends_with("/series") && name == "name")
+                || upload;
             assert_eq!(
                 param["required"],
                 Value::Bool(required),

@@ -21,7 +21,9 @@ use tokio::sync::watch;
 use self::compare::{Report, compare_table, measured, planned, unmatched};
 use self::entry::{Budget, Named};
 use self::numbers::ThesisNumbers;
-use crate::platform::{ArtifactArgs, DatabaseArgs, local_workers, runtime, start_server, stop_signal, wait_for};
+use crate::platform::{
+    ArtifactArgs, DatabaseArgs, local_workers, runtime, start_server, stop_signal, wait_for,
+};
 
 /// The file of the thesis's numbers, beside the entries.
 pub const NUMBERS_FILE: &str = "numbers.toml";

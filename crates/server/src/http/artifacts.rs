@@ -117,14 +117,13 @@ pub(super) async fn execution_artifacts(
 
 /// The artifact's bytes, streamed from the store, with their SHA-256 in a header.
 async fn download(state: &AppState, located: Located) -> Result<Response, ApiError> {
-    let stream = state.artifacts.get(&located.key).await.map_err(unavailable)?;
+    let stream = state
+        .artifacts
+        .get(&located.key)
+        .await
+        .map_err(unavailable)?;
     let a = &located.artifact;
-    let name = format!(
-        "polab-job{}-{}-{}.tar",
-        a.job_id,
-        a.kind.as_str(),
-        a.step
-    );
+    let name = format!("polab-job{}-{}-{}.tar", a.job_id, a.kind.as_str(), a.step);
     Ok((
         [
             (header::CONTENT_TYPE, "application/x-tar".to_owned()),

@@ -71,7 +71,10 @@ fn api_router() -> OpenApiRouter<AppState> {
         .routes(routes!(jobs::heartbeat))
         .routes(routes!(jobs::upload))
         .routes(routes!(jobs::finish))
-        .routes(routes!(artifacts::upload_artifact, artifacts::job_artifacts))
+        .routes(routes!(
+            artifacts::upload_artifact,
+            artifacts::job_artifacts
+        ))
         .routes(routes!(artifacts::get_artifact))
         .routes(routes!(artifacts::execution_artifacts))
         .routes(routes!(artifacts::execution_policy))

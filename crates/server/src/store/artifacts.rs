@@ -50,7 +50,8 @@ impl Store {
     /// under the experiment's prefix (the random part keeps two uploads of one step apart).
     pub async fn artifact_key(&self, job: JobId, upload: &ArtifactUpload) -> Result<String> {
         let mut conn = self.pool.acquire().await?;
-        let (execution, experiment) = Self::leased_execution(&mut conn, job, upload.attempt).await?;
+        let (execution, experiment) =
+            Self::leased_execution(&mut conn, job, upload.attempt).await?;
         let mut salt = [0u8; 6];
         rand::rng().fill_bytes(&mut salt);
         let salt: String = salt.iter().map(|b| format!("{b:02x}")).collect();
@@ -113,7 +114,11 @@ impl Store {
     }
 
     /// A job's artifacts (of `kind`, or all), newest step first.
-    pub async fn job_artifacts(&self, job: JobId, kind: Option<ArtifactKind>) -> Result<Vec<Artifact>> {
+    pub async fn job_artifacts(
+        &self,
+        job: JobId,
+        kind: Option<ArtifactKind>,
+    ) -> Result<Vec<Artifact>> {
         self.job(job).await?;
         let rows = sqlx::query(&format!(
             "SELECT {ARTIFACT_COLUMNS} FROM artifacts WHERE job_id = $1 AND ($2 = '' OR kind = $2) \
