@@ -1542,7 +1542,12 @@ async function executionView(root, id, signal) {
           el(
             'td',
             {},
-            link(`/api/artifacts/${a.id}`, a.kind, `polab-job${a.job_id}-${a.kind}-${a.step}.tar`, 'download'),
+            link(
+              `/api/artifacts/${a.id}`,
+              a.kind,
+              `polab-job${a.job_id}-${a.kind}-${a.step}.tar`,
+              'download',
+            ),
           ),
         ),
       ),
