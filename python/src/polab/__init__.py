@@ -1,6 +1,7 @@
 """polab from Python: a client of polab's server and a Gymnasium wrapper that logs runs to it.
 
 client = polab.Client("http://127.0.0.1:8080", token)
+policy = polab.load_policy(client.download_policy(execution_id, "policy.tar"))
 with polab.run(name="sac", config={"lr": 3e-4}, server=..., token=...) as run:
     env = polab.wrap(gymnasium.make("Pendulum-v1"), run)
 """
@@ -12,6 +13,8 @@ from typing import TYPE_CHECKING
 from .client import Client, Filters
 from .errors import (
     BadRequest,
+    Busy,
+    Corrupt,
     Fenced,
     Forbidden,
     NotFound,
@@ -20,6 +23,7 @@ from .errors import (
     Unauthorized,
     Unreachable,
 )
+from .policy import Policy, load_policy
 from .tracking import Run, Terminated, config, run
 
 if TYPE_CHECKING:
@@ -43,18 +47,22 @@ def wrap(env: gymnasium.Env[ObsT, ActT], run: Run, cost: Cost | None = None) -> 
 
 __all__ = [
     "BadRequest",
+    "Busy",
     "Client",
+    "Corrupt",
     "Fenced",
     "Filters",
     "Forbidden",
     "NotFound",
     "PolabError",
+    "Policy",
     "Run",
     "ServerError",
     "Terminated",
     "Unauthorized",
     "Unreachable",
     "config",
+    "load_policy",
     "run",
     "wrap",
 ]

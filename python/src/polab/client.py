@@ -1,9 +1,12 @@
-"""A client of polab's server: experiments, executions, their series and the results service."""
+"""A client of polab's server: experiments, executions, their series and artifacts, and the
+results service."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -11,8 +14,10 @@ from typing import TYPE_CHECKING, Any, Literal, TypedDict, cast
 
 import httpx
 
-from .errors import PolabError, Unreachable, for_status
+from .errors import Busy, Corrupt, Fenced, PolabError, Unreachable, for_status
 from .types import (
+    Artifact,
+    ArtifactKind,
     ExecutionDetail,
     ExecutionState,
     Experiment,
@@ -38,6 +43,11 @@ if TYPE_CHECKING:
 
 Query = list[tuple[str, str | int | float | bool | None]]
 XAxis = Literal["step", "index", "wall_time", "episode"]
+
+SHA256_HEADER = "x-polab-sha256"
+"""The header that carries a downloaded artifact's SHA-256 (hex)."""
+CHUNK = 1 << 20
+"""The bytes a download writes at a time."""
 
 
 class Filters(TypedDict, total=False):
@@ -135,13 +145,41 @@ class Client:
             answer = self._http.request(method, path, params=query, json=body)
         except httpx.TransportError as e:
             raise Unreachable(f"{self.server}: {e}") from e
-        if answer.is_error:
-            try:
-                message = str(answer.json()["error"])
-            except (ValueError, KeyError, TypeError):
-                message = answer.text or answer.reason_phrase
-            raise for_status(answer.status_code, message)
+        _raise_for(answer)
         return answer
+
+    def _download(self, path: str, to: str | os.PathLike[str], query: Query | None = None) -> Path:
+        """Streams ``path``'s bytes into the file ``to`` (or, where ``to`` is a directory, into
+        the file the server names there), hashing them as they come; they are kept only if
+        their SHA-256 is the one the answer's header names."""
+        try:
+            with self._http.stream("GET", path, params=query) as answer:
+                if answer.is_error:
+                    answer.read()
+                    _raise_for(answer)
+                target = Path(to)
+                if target.is_dir():
+                    target /= _file_name(answer) or Path(path).name
+                expected = answer.headers.get(SHA256_HEADER)
+                if not expected:
+                    message = f"{path}: the answer names no SHA-256 ({SHA256_HEADER})"
+                    raise PolabError(message, answer.status_code)
+                # A partial file beside the target, renamed over it once whole and checked.
+                partial = target.with_name(f".{target.name}.{os.getpid()}.part")
+                try:
+                    digest = hashlib.sha256()
+                    with partial.open("wb") as f:
+                        for chunk in answer.iter_bytes(CHUNK):
+                            digest.update(chunk)
+                            f.write(chunk)
+                    verify_sha256(expected, digest.hexdigest(), path, answer.status_code)
+                    partial.replace(target)
+                except BaseException:
+                    partial.unlink(missing_ok=True)
+                    raise
+        except httpx.TransportError as e:
+            raise Unreachable(f"{self.server}: {e}") from e
+        return target
 
     def _json(self, method: str, path: str, *, query: Query | None = None, body: Any = None) -> Any:
         return self._request(method, path, query=query, body=body).json()
@@ -182,6 +220,15 @@ class Client:
         path = f"/api/experiments/{experiment_id}/cancel"
         return cast(Experiment, self._json("POST", path))
 
+    def delete_experiment(self, experiment_id: int) -> None:
+        """Deletes an experiment (an admin's token): its jobs, executions, metrics, events and
+        artifacts. Raises :class:`~polab.errors.Busy` while a job of it runs (cancel it and
+        let its jobs end first)."""
+        try:
+            self._request("DELETE", f"/api/experiments/{experiment_id}")
+        except Fenced as e:
+            raise Busy(e.message, e.status) from None
+
     # Executions.
 
     def executions(self, **filters: Unpack[Filters]) -> Page:
@@ -215,6 +262,39 @@ class Client:
     def events(self, execution_id: int) -> list[RunEvent]:
         """The run events of an execution, with the batch each came in."""
         return cast(list[RunEvent], self._json("GET", f"/api/executions/{execution_id}/events"))
+
+    # Artifacts: checkpoints and policies in the server's object store.
+
+    def artifacts(self, execution_id: int) -> list[Artifact]:
+        """The artifacts of an execution's run (its job's, earlier attempts' included),
+        newest step first."""
+        path = f"/api/executions/{execution_id}/artifacts"
+        return cast(list[Artifact], self._json("GET", path))
+
+    def job_artifacts(self, job_id: int, kind: ArtifactKind | None = None) -> list[Artifact]:
+        """A job's artifacts, newest step first; only checkpoints or policies where ``kind``
+        names one."""
+        query: Query = [] if kind is None else [("kind", kind)]
+        return cast(list[Artifact], self._json("GET", f"/api/jobs/{job_id}/artifacts", query=query))
+
+    def download_artifact(self, artifact_id: int, path: str | os.PathLike[str]) -> Path:
+        """Downloads an artifact (a tar) to the file ``path``, or into the directory ``path``
+        under the server's name for it (``polab-jobJ-KIND-STEP.tar``); returns the file.
+
+        The bytes stream to disk and are checked against the SHA-256 the server sends: a
+        mismatch raises :class:`~polab.errors.Corrupt` and leaves no file.
+        """
+        return self._download(f"/api/artifacts/{artifact_id}", path)
+
+    def download_policy(
+        self, execution_id: int, path: str | os.PathLike[str], step: int | None = None
+    ) -> Path:
+        """Downloads an execution's policy (a tar of ``config.json`` and ``actor.bpk``, what
+        ``polab eval`` runs and :func:`polab.load_policy` reads) as :meth:`download_artifact`
+        does: the latest, the final one once the run has ended, or the one checkpointed at
+        ``step``. Raises :class:`~polab.errors.NotFound` when there is none."""
+        query: Query = [] if step is None else [("step", step)]
+        return self._download(f"/api/executions/{execution_id}/policy", path, query)
 
     # Results over the filtered executions.
 
@@ -375,6 +455,33 @@ class Client:
         """Ends an attempt as succeeded, failed (with its error) or cancelled."""
         body = {"attempt": attempt, "outcome": outcome, "error": error}
         return cast(Job, self._json("POST", f"/api/jobs/{job_id}/finish", body=body))
+
+
+def _raise_for(answer: httpx.Response) -> None:
+    """Raises the error of a failed answer (read in full), with the server's message."""
+    if not answer.is_error:
+        return
+    try:
+        message = str(answer.json()["error"])
+    except (ValueError, KeyError, TypeError):
+        message = answer.text or answer.reason_phrase
+    raise for_status(answer.status_code, message)
+
+
+def _file_name(answer: httpx.Response) -> str | None:
+    """The file name in the answer's Content-Disposition, if a plain one."""
+    found = re.search(r'filename="([^"/\\]+)"', answer.headers.get("content-disposition", ""))
+    return found.group(1) if found and found.group(1) not in (".", "..") else None
+
+
+def verify_sha256(
+    expected: str, actual: str, what: str = "the download", status: int | None = None
+) -> None:
+    """Raises :class:`~polab.errors.Corrupt` unless the SHA-256 ``actual`` (hex) is
+    ``expected`` (hex, of either case)."""
+    if actual.lower() != expected.strip().lower():
+        message = f"{what}: its bytes' SHA-256 is {actual}, the server's is {expected}"
+        raise Corrupt(message, status)
 
 
 def _aggregation_query(

@@ -40,6 +40,15 @@ class Fenced(PolabError):
     """409: the attempt no longer holds its job's lease, so it may not write."""
 
 
+class Busy(PolabError):
+    """409 to a deletion: a job of the experiment still runs (cancel it and let it end)."""
+
+
+class Corrupt(PolabError):
+    """A download's bytes are not the ones the server holds: their SHA-256 is not the one its
+    ``x-polab-sha256`` header names (``status`` is the answer's). Nothing is left on disk."""
+
+
 class ServerError(PolabError):
     """5xx: the server failed."""
 

@@ -7,6 +7,7 @@ from typing import Any, Literal, NotRequired, TypedDict
 ExecutionState = Literal["running", "succeeded", "failed", "lost", "released", "cancelled"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 Outcome = Literal["succeeded", "failed", "cancelled"]
+ArtifactKind = Literal["checkpoint", "policy"]
 
 
 class JobCounts(TypedDict):
@@ -159,6 +160,26 @@ class NewRun(TypedDict):
     attempt: int
     lease_seconds: float
     token: str
+
+
+class Artifact(TypedDict):
+    """A checkpoint or a policy of a job, kept in the server's object store
+    (crates/api/src/artifacts.rs). ``created_at`` is Unix milliseconds."""
+
+    id: int
+    job_id: int
+    execution_id: int
+    """The execution (attempt) that uploaded it."""
+    attempt: int
+    kind: ArtifactKind
+    """A checkpoint is the whole state a job resumes from; a policy is the actor and the
+    configuration that rebuilds it (``config.json`` and ``actor.bpk``)."""
+    step: int
+    """The environment step the run had reached."""
+    size: int
+    sha256: str
+    """The SHA-256 of its bytes, hex."""
+    created_at: int
 
 
 class Point(TypedDict):
