@@ -332,6 +332,46 @@ async function main() {
       `execution ${one.id} shows its ${series} series, its configuration and ${detail.length} charts`,
     );
 
+    // Its policy and checkpoints: the API's artifacts in a table, or a line saying there are
+    // none (seed data of recorded metrics has none).
+    const held = await api(`/api/executions/${one.id}/artifacts`);
+    const section = await page.$eval('#view', (v) => {
+      const table = v.querySelector('table#artifacts');
+      const empty = [...v.querySelectorAll('p.empty')].find(
+        (p) => p.textContent === 'No checkpoint or policy yet.',
+      );
+      return {
+        heading: [...v.querySelectorAll('h2')].some(
+          (h) => h.textContent === 'Policy and checkpoints',
+        ),
+        empty: empty != null && !empty.hidden,
+        table: table != null && !table.hidden,
+        rows: table?.querySelectorAll('tbody tr').length ?? 0,
+        policy: v.querySelector('p.downloads a[data-kind=policy]') != null,
+      };
+    });
+    check(section.heading, `execution ${one.id} has no "Policy and checkpoints" section`);
+    if (held.length === 0) {
+      check(
+        section.empty && !section.table && !section.policy,
+        `execution ${one.id} has no artifacts but does not say "No checkpoint or policy yet.": ${JSON.stringify(section)}`,
+      );
+    } else {
+      check(
+        !section.empty && section.table && section.rows === held.length,
+        `execution ${one.id} shows ${section.rows} artifacts, the API has ${held.length}`,
+      );
+      check(
+        section.policy === held.some((a) => a.kind === 'policy'),
+        `execution ${one.id}'s policy link does not follow its artifacts`,
+      );
+    }
+    checked.push(
+      held.length === 0
+        ? `execution ${one.id}, with no artifacts, says "No checkpoint or policy yet."`
+        : `execution ${one.id} lists the API's ${held.length} artifacts`,
+    );
+
     // Compare: a chart of the filtered executions drawn from /api/aggregate; pointing at it
     // shows each group's value there in the legend.
     const filter = new URLSearchParams({ env: common });
