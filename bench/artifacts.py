@@ -1,12 +1,12 @@
 """What keeping checkpoints in the artifact store costs: their size and upload time at 100 000
 environment steps, and the training slowdown from uploading them.
 
-1. Size and upload time. For each case (POCanon16 MLP, POFlowers320 attention), a job of 100 000
-   pre-training steps in one epoch runs through `polab serve` (SQLite, artifacts in a local
-   directory) and one `polab work`: its checkpoint at step 100 000 holds a replay buffer of
-   100 000 transitions and the learner's networks and optimizer states, as a run of 100 000
-   learning steps would. The worker's `uploaded` event gives each artifact's size and the seconds
-   its packing (tar and SHA-256) and its upload took.
+1. Size and upload time. For each case (POCanon16 MLP, POFlowers320 attention; and POCanon16 at
+   10^6 steps), a job of 100 000 (10^6) pre-training steps in one epoch runs through
+   `polab serve` (SQLite, artifacts in a local directory) and one `polab work`: its checkpoint at
+   that step holds a replay buffer of that many transitions and the learner's networks and
+   optimizer states, as a run of as many learning steps would. The worker's `uploaded` event gives
+   each artifact's size and the seconds its packing (tar and SHA-256) and its upload took.
 2. Slowdown. POCanon16 MLP with a replay of 100 000 transitions learns for EPOCHS epochs of 2 000
    steps, through the worker (a checkpoint uploaded after each epoch) and through `polab train`
    (checkpoints on the local disk only), alternately, REPEATS times each. The figure is the
@@ -32,22 +32,29 @@ import httpx
 PRETRAIN = 100_000
 
 
-def config(env: str, encoder: dict[str, Any], steps: int, epoch: int) -> dict[str, Any]:
+def config(env: str, encoder: dict[str, Any], steps: int, epoch: int, pretrain: int = PRETRAIN) -> dict[str, Any]:
     return {
         "env": env,
         "steps": steps,
         "epoch_length": epoch,
-        "pretrain_steps": PRETRAIN,
+        "pretrain_steps": pretrain,
         "eval_episodes": 1,
         "final_eval_episodes": 1,
         "agent": {"encoder": encoder},
     }
 
 
+MILLION = 1_000_000
+# Each case: its job, and the step of the checkpoint measured (its last, its only one).
 CASES = {
-    "POCanon16 MLP": config("POCanon16-v0", {"kind": "mlp"}, PRETRAIN, PRETRAIN),
-    "POFlowers320 attention": config(
-        "POFlowers320-v0", {"kind": "attention"}, PRETRAIN, PRETRAIN
+    "POCanon16 MLP": (config("POCanon16-v0", {"kind": "mlp"}, PRETRAIN, PRETRAIN), PRETRAIN),
+    "POFlowers320 attention": (
+        config("POFlowers320-v0", {"kind": "attention"}, PRETRAIN, PRETRAIN),
+        PRETRAIN,
+    ),
+    "POCanon16 MLP, 10^6 steps": (
+        config("POCanon16-v0", {"kind": "mlp"}, MILLION, MILLION, MILLION),
+        MILLION,
     ),
 }
 
@@ -61,8 +68,7 @@ class Platform:
         db = f"sqlite://{root / 'polab.db'}"
         self.env = {**os.environ, "POLAB_DATABASE_URL": db, "RUST_LOG": "warn"}
         tokens = {
-            role: self.run("token", "create", "--role", role).strip().split()[-1]
-            for role in ("submitter", "worker")
+            role: self.run("token", "create", "--role", role).strip().split()[-1] for role in ("submitter", "worker")
         }
         self.worker_token = tokens["worker"]
         self.url = "http://127.0.0.1:18321"
@@ -70,9 +76,7 @@ class Platform:
             [polab, "serve", "--bind", "127.0.0.1:18321", "--artifacts", str(root / "artifacts")],
             env=self.env,
         )
-        self.http = httpx.Client(
-            base_url=self.url, headers={"Authorization": f"Bearer {tokens['submitter']}"}
-        )
+        self.http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {tokens['submitter']}"})
         for _ in range(100):
             try:
                 self.http.get("/api/health")
@@ -82,17 +86,14 @@ class Platform:
         raise RuntimeError("the server did not start")
 
     def run(self, *args: str) -> str:
-        return subprocess.run(
-            [self.polab, *args], env=self.env, check=True, capture_output=True, text=True
-        ).stdout
+        return subprocess.run([self.polab, *args], env=self.env, check=True, capture_output=True, text=True).stdout
 
     def train_through_worker(self, name: str, job: dict[str, Any]) -> int:
         """Submits one job, works it to the end, and answers its execution's id."""
         spec = {"name": name, "seeds": [1], "config": job}
         experiment = self.http.post("/api/experiments", json=spec).raise_for_status().json()
         subprocess.run(
-            [self.polab, "work", "--server", self.url, "--exit-when-idle"]
-            + ["--work-dir", str(self.root / "work")],
+            [self.polab, "work", "--server", self.url, "--exit-when-idle", "--work-dir", str(self.root / "work")],
             env={**self.env, "POLAB_TOKEN": self.worker_token},
             check=True,
         )
@@ -112,10 +113,10 @@ class Platform:
 def sizes(platform: Platform) -> None:
     print("| case | checkpoint | policy | packing (s) | checkpoint upload (s) | policy upload (s) |")
     print("|---|---:|---:|---:|---:|---:|")
-    for name, job in CASES.items():
+    for name, (job, step) in CASES.items():
         execution = platform.train_through_worker(name, job)
         uploaded = [e for e in platform.events(execution) if e.get("event") == "uploaded"]
-        at = next(e for e in uploaded if e["step"] == PRETRAIN)
+        at = next(e for e in uploaded if e["step"] == step)
         kinds = {a["kind"]: a for a in at["artifacts"]}
         mib = {k: a["bytes"] / 2**20 for k, a in kinds.items()}
         print(
@@ -130,9 +131,7 @@ def learning_speed(epochs_csv: Path) -> float:
     rows = epochs_csv.read_text().splitlines()
     header = rows[0].split(",")
     column, step = header.index("steps_per_second"), header.index("step")
-    speeds = [
-        float(r.split(",")[column]) for r in rows[1:] if int(r.split(",")[step]) > PRETRAIN
-    ]
+    speeds = [float(r.split(",")[column]) for r in rows[1:] if int(r.split(",")[step]) > PRETRAIN]
     return statistics.mean(speeds)
 
 
@@ -141,20 +140,14 @@ def slowdown(platform: Platform, repeats: int, epochs: int) -> None:
     job["pretrain_steps"] = PRETRAIN
     toml = platform.root / "slowdown.toml"
     toml.write_text(
-        "\n".join(
-            f"{k} = {json.dumps(v)}" for k, v in job.items() if not isinstance(v, dict)
-        )
+        "\n".join(f"{k} = {json.dumps(v)}" for k, v in job.items() if not isinstance(v, dict))
         + '\n[agent.encoder]\nkind = "mlp"\n'
     )
     worker, local = [], []
     for r in range(repeats):
         execution = platform.train_through_worker(f"slowdown {r}", job)
-        series = platform.http.get(
-            f"/api/executions/{execution}/series", params={"name": "steps_per_second"}
-        ).json()
-        worker.append(
-            statistics.mean(v for s, v in zip(series["step"], series["value"]) if s > PRETRAIN)
-        )
+        series = platform.http.get(f"/api/executions/{execution}/series", params={"name": "steps_per_second"}).json()
+        worker.append(statistics.mean(v for s, v in zip(series["step"], series["value"], strict=True) if s > PRETRAIN))
         out = platform.root / f"train-{r}"
         platform.run("train", "--config", str(toml), "--out", str(out))
         local.append(learning_speed(out / "epochs.csv"))
@@ -171,13 +164,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--skip-sizes", action="store_true")
+    parser.add_argument("--skip-slowdown", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="polab-artifacts-") as root:
         platform = Platform(args.polab_bin, Path(root))
         try:
             if not args.skip_sizes:
                 sizes(platform)
-            slowdown(platform, args.repeats, args.epochs)
+            if not args.skip_slowdown:
+                slowdown(platform, args.repeats, args.epochs)
         finally:
             platform.close()
 
