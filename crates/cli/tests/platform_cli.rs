@@ -334,6 +334,36 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_store_that_fails_mid_run_costs_the_uploads_not_the_training() {
+    let dir = tempfile::tempdir().expect("a directory");
+    let store = dir.path().join("artifacts");
+    let artifacts = Artifacts::open(&store.display().to_string())
+        .await
+        .expect("a local store");
+    let db = database(polab_server::Dialect::Sqlite).await;
+    let addr = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let resolve = Arc::new(polab_agents::resolve_config);
+    let s = serve_with(&db.url, addr, artifacts, Settings::default(), resolve).await;
+    let token = worker_token(&s).await;
+    let experiment = submit_tiny(&s).await;
+    let mut w = worker(&s.url(), &token, &dir.path().join("work"), "w", true);
+    first_epoch(&s.anonymous, experiment).await;
+    // The store's directory becomes a file: every write to it fails from now on.
+    std::fs::remove_dir_all(&store).expect("removed");
+    std::fs::write(&store, "not a directory").expect("a file in its place");
+    assert!(wait_exit(&mut w, Duration::from_secs(120)).success());
+    let runs = executions(&s.anonymous, experiment).await;
+    assert_eq!(runs[0].state, ExecutionState::Succeeded);
+    assert_complete(&s.anonymous, runs[0].id).await;
+    let events = s.anonymous.events(runs[0].id).await.expect("events");
+    let failed = events
+        .iter()
+        .filter(|e| e.body["event"] == "artifact_error")
+        .count();
+    assert!(failed > 0, "the failed uploads are in the events");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_job_resumes_on_another_machine_from_a_local_store() {
     let dir = tempfile::tempdir().expect("a directory");
     let store = dir.path().join("artifacts").display().to_string();
@@ -865,5 +895,28 @@ fn the_server_entrypoint_answers_its_health_check_and_stops_on_sigterm() {
         health(&url).status.code(),
         Some(1),
         "a server that is down fails the check"
+    );
+}
+
+#[test]
+fn a_server_whose_artifact_store_cannot_be_written_does_not_start() {
+    let dir = tempfile::tempdir().expect("dir");
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "x").expect("a file");
+    let out = Command::new(POLAB)
+        .args(["serve", "--bind", "127.0.0.1:0", "--artifacts"])
+        .arg(file.join("artifacts"))
+        .env(
+            "POLAB_DATABASE_URL",
+            format!("sqlite://{}", dir.path().join("p.db").display()),
+        )
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("polab serve");
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("artifact store") && stderr.contains("a-file"),
+        "{stderr}"
     );
 }

@@ -201,7 +201,7 @@ fn artifact_error(step: u64, action: &str, e: &dyn std::fmt::Display) -> Value {
 }
 
 /// Uploads of a job's last snapshot once training has ended, before it gives up.
-const FINAL_TRIES: u32 = 6;
+const FINAL_TRIES: u32 = 4;
 
 /// Uploads the newest snapshot that `snapshots` brings, until it closes: a snapshot whose
 /// upload fails is tried again, until a newer one supersedes it (or, once training is over,

@@ -810,7 +810,7 @@ async fn reads_can_be_protected_and_the_openapi_document_matches_the_routes() {
         serde_json::to_value(polab_server::openapi()).expect("json")
     );
     let paths = doc["paths"].as_object().expect("paths");
-    assert_eq!(paths.len(), 21, "{:?}", paths.keys().collect::<Vec<_>>());
+    assert_eq!(paths.len(), 25, "{:?}", paths.keys().collect::<Vec<_>>());
     for (path, item) in paths {
         for method in item.as_object().expect("methods").keys() {
             let url = format!("{}{}", s.url(), path.replace("{id}", "1"));
