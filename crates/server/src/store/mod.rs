@@ -128,7 +128,16 @@ impl Store {
         };
         let options = AnyPoolOptions::new().acquire_timeout(Duration::from_secs(30));
         let pool = match dialect {
-            Dialect::Postgres => options.max_connections(16),
+            // PostgreSQL's JIT compiles a query whose estimated cost is high, and a chart's
+            // query for the points of unsketched series is estimated at every point of every
+            // execution even when it finds none: compiling it took longer than all the rest of
+            // the chart. The store's queries are short; none gains from it.
+            Dialect::Postgres => options.max_connections(16).after_connect(|conn, _| {
+                Box::pin(async move {
+                    sqlx::query("SET jit = off").execute(conn).await?;
+                    Ok(())
+                })
+            }),
             // In WAL mode, NORMAL syncs at checkpoints rather than at every commit: a power
             // cut may lose the last commits but never corrupts the file (SQLite's docs), and
             // ingest no longer waits on a sync per batch.
