@@ -83,17 +83,68 @@ impl Alpha {
     }
 }
 
-/// The safety temperature, sigma >= 0.
+/// The gains of a PID Lagrangian beside the integral one (Stooke, Achiam and Abbeel 2020,
+/// "Responsive safety in reinforcement learning by PID Lagrangian methods", algorithm 2): sigma
+/// is `(Kp e + Ki I + Kd r)+` of the cost estimate's excess `e` over the limit, its running
+/// sum `I` (projected at zero, so that a long stretch under the limit stores no credit), and
+/// its rise `r` (positive part: a falling cost does not lower sigma faster). `Ki` is
+/// `sigma_learning_rate`; `Kp = Kd = 0` is the plain update.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SigmaPid {
+    /// Kp: sigma per unit of the (smoothed) excess of the cost estimate over the limit.
+    #[serde(default)]
+    pub kp: f64,
+    /// Kd: sigma per unit of the (smoothed) cost estimate's rise since the last update.
+    #[serde(default)]
+    pub kd: f64,
+    /// The weight on the past of the moving average that the P and D terms see (0: none):
+    /// the estimate is a batch mean, noisy from one update to the next.
+    #[serde(default = "SigmaPid::default_smoothing")]
+    pub smoothing: f64,
+}
+
+impl SigmaPid {
+    fn default_smoothing() -> f64 {
+        0.99
+    }
+}
+
+/// The three terms of a PID update of sigma, as it last made them.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct PidTerms {
+    /// Kp times the excess.
+    pub p: f64,
+    /// Ki times the integral.
+    pub i: f64,
+    /// Kd times the rise.
+    pub d: f64,
+}
+
+/// The safety temperature, sigma >= 0, and the state of its PID controller when it has one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sigma {
     value: f64,
+    /// The PID controller's integral, in units of the excess (sigma / Ki at the start).
+    #[serde(default)]
+    integral: f64,
+    /// The moving average of the cost estimate that P and D see; `None` before the first.
+    #[serde(default)]
+    smoothed: Option<f64>,
+    #[serde(default)]
+    terms: PidTerms,
 }
 
 impl Sigma {
-    /// Sigma starting at `initial` (clamped to 0 if negative).
-    pub fn new(initial: f64) -> Self {
+    /// Sigma starting at `initial` (clamped to 0 if negative); `ki` is the integral gain
+    /// (the learning rate), which a PID controller's integral starts from.
+    pub fn new(initial: f64, ki: f64) -> Self {
+        let value = initial.max(0.0);
         Self {
-            value: initial.max(0.0),
+            value,
+            integral: value / ki,
+            smoothed: None,
+            terms: PidTerms::default(),
         }
     }
 
@@ -102,11 +153,30 @@ impl Sigma {
         self.value
     }
 
-    /// Projected gradient ascent on the constraint (algorithm 1's dual 2,
-    /// `sigma <- sigma + lr (Q_c - d)`, then onto sigma >= 0): sigma rises while the cost critic's
-    /// estimate exceeds the limit and falls, down to 0, while it is below.
-    pub fn update(&mut self, mean_cost_q: f64, limit: f64, lr: f64) {
-        self.value = (self.value + lr * (mean_cost_q - limit)).max(0.0);
+    /// The terms of the last PID update (zeros before one, or under the plain update).
+    pub fn terms(&self) -> PidTerms {
+        self.terms
+    }
+
+    /// One update from the cost critic's estimate `cost` and the `limit` it is held to:
+    /// projected gradient ascent without `pid` (algorithm 1's dual 2, `sigma <- sigma +
+    /// lr (Q_c - d)`, then onto sigma >= 0: sigma rises while the estimate exceeds the limit and
+    /// falls, down to 0, while it is below), the PID Lagrangian with it.
+    pub fn update(&mut self, cost: f64, limit: f64, lr: f64, pid: Option<&SigmaPid>) {
+        let Some(pid) = pid else {
+            self.value = (self.value + lr * (cost - limit)).max(0.0);
+            return;
+        };
+        self.integral = (self.integral + cost - limit).max(0.0);
+        let before = self.smoothed.unwrap_or(cost);
+        let smoothed = pid.smoothing * before + (1.0 - pid.smoothing) * cost;
+        self.smoothed = Some(smoothed);
+        self.terms = PidTerms {
+            p: pid.kp * (smoothed - limit),
+            i: lr * self.integral,
+            d: pid.kd * (smoothed - before).max(0.0),
+        };
+        self.value = (self.terms.p + self.terms.i + self.terms.d).max(0.0);
     }
 }
 
@@ -198,17 +268,101 @@ mod tests {
 
     #[test]
     fn sigma_rises_above_the_limit_falls_below_it_and_never_goes_negative() {
-        let mut sigma = Sigma::new(0.0);
-        sigma.update(5.0, 2.0, 0.1);
+        let mut sigma = Sigma::new(0.0, 0.1);
+        sigma.update(5.0, 2.0, 0.1, None);
         assert!((sigma.value() - 0.3).abs() < 1e-12);
-        sigma.update(1.0, 2.0, 0.1);
+        sigma.update(1.0, 2.0, 0.1, None);
         assert!((sigma.value() - 0.2).abs() < 1e-12);
         for _ in 0..100 {
-            sigma.update(0.0, 2.0, 0.1);
+            sigma.update(0.0, 2.0, 0.1, None);
             assert!(sigma.value() >= 0.0);
         }
         assert_eq!(sigma.value(), 0.0);
-        assert_eq!(Sigma::new(-3.0).value(), 0.0);
+        assert_eq!(Sigma::new(-3.0, 0.1).value(), 0.0);
+    }
+
+    /// A cost estimate that swings around the limit of 2.
+    fn swinging(k: usize) -> f64 {
+        2.0 + 3.0 * ((k as f64) / 7.0).sin() + if k.is_multiple_of(5) { 1.5 } else { -0.5 }
+    }
+
+    #[test]
+    fn a_pid_without_p_and_d_is_the_plain_update() {
+        let pid = SigmaPid {
+            kp: 0.0,
+            kd: 0.0,
+            smoothing: 0.9,
+        };
+        let (mut plain, mut controlled) = (Sigma::new(0.7, 0.05), Sigma::new(0.7, 0.05));
+        for k in 0..500 {
+            plain.update(swinging(k), 2.0, 0.05, None);
+            controlled.update(swinging(k), 2.0, 0.05, Some(&pid));
+            assert!(
+                (plain.value() - controlled.value()).abs() < 1e-9,
+                "update {k}: {} vs {}",
+                plain.value(),
+                controlled.value()
+            );
+        }
+        assert_eq!(controlled.terms().p, 0.0);
+        assert_eq!(controlled.terms().d, 0.0);
+    }
+
+    #[test]
+    fn the_integral_stores_no_credit_below_the_limit_and_the_derivative_acts_on_rises_alone() {
+        let pid = SigmaPid {
+            kp: 0.5,
+            kd: 2.0,
+            smoothing: 0.0,
+        };
+        let mut sigma = Sigma::new(0.0, 0.1);
+        // A long stretch far under the limit: the integral stays at zero, not far below it...
+        for _ in 0..1000 {
+            sigma.update(0.0, 2.0, 0.1, Some(&pid));
+        }
+        assert_eq!(sigma.value(), 0.0);
+        assert_eq!(sigma.terms().i, 0.0);
+        // ...so the first excess raises sigma at once, by every term.
+        sigma.update(3.0, 2.0, 0.1, Some(&pid));
+        let t = sigma.terms();
+        assert!((t.p - 0.5).abs() < 1e-12, "{t:?}");
+        assert!((t.i - 0.1).abs() < 1e-12, "{t:?}");
+        assert!((t.d - 6.0).abs() < 1e-12, "a rise of 3: {t:?}");
+        assert!((sigma.value() - 6.6).abs() < 1e-12);
+        // A falling cost: no derivative term, and sigma falls with the excess.
+        sigma.update(2.5, 2.0, 0.1, Some(&pid));
+        let t = sigma.terms();
+        assert_eq!(t.d, 0.0, "{t:?}");
+        assert!((t.i - 0.15).abs() < 1e-12, "{t:?}");
+        assert!((sigma.value() - (0.25 + 0.15)).abs() < 1e-12);
+        // Never below zero, whatever the terms.
+        sigma.update(-50.0, 2.0, 0.1, Some(&pid));
+        assert_eq!(sigma.value(), 0.0);
+        assert!(sigma.terms().p < 0.0);
+    }
+
+    #[test]
+    fn smoothing_damps_what_p_and_d_see() {
+        let smooth = SigmaPid {
+            kp: 1.0,
+            kd: 1.0,
+            smoothing: 0.9,
+        };
+        let raw = SigmaPid {
+            smoothing: 0.0,
+            ..smooth
+        };
+        let (mut a, mut b) = (Sigma::new(0.0, 0.01), Sigma::new(0.0, 0.01));
+        let mut swings = (0.0f64, 0.0f64);
+        let mut last = (0.0, 0.0);
+        for k in 0..300 {
+            a.update(swinging(k), 2.0, 0.01, Some(&smooth));
+            b.update(swinging(k), 2.0, 0.01, Some(&raw));
+            swings.0 += (a.value() - last.0).abs();
+            swings.1 += (b.value() - last.1).abs();
+            last = (a.value(), b.value());
+        }
+        assert!(swings.0 < swings.1 / 3.0, "{swings:?}");
     }
 
     #[test]

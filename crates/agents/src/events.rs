@@ -8,6 +8,7 @@ use std::path::Path;
 use polab_envs::rollout::Summary;
 use serde::{Deserialize, Serialize};
 
+use crate::duals::PidTerms;
 use crate::sac::ParamCounts;
 
 /// Which kind of episode.
@@ -94,6 +95,9 @@ pub struct EpochRecord {
     pub alpha: f64,
     /// Safety temperature at the epoch's end.
     pub sigma: f64,
+    /// The terms of sigma's last update, under a PID Lagrangian.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma_terms: Option<PidTerms>,
     /// Mean critic loss over the epoch's updates.
     #[serde(deserialize_with = "f64_or_nan")]
     pub q_loss: f64,
@@ -233,6 +237,9 @@ struct EpochRow {
     cost_threshold: f64,
     cumulative_return: f64,
     cumulative_cost: f64,
+    sigma_p: f64,
+    sigma_i: f64,
+    sigma_d: f64,
 }
 
 impl Sink for FileSink {
@@ -265,6 +272,9 @@ impl Sink for FileSink {
                 cost_threshold: e.cost_threshold,
                 cumulative_return: e.cumulative_return,
                 cumulative_cost: e.cumulative_cost,
+                sigma_p: e.sigma_terms.map_or(f64::NAN, |t| t.p),
+                sigma_i: e.sigma_terms.map_or(f64::NAN, |t| t.i),
+                sigma_d: e.sigma_terms.map_or(f64::NAN, |t| t.d),
             })?,
             _ => {}
         }
@@ -314,6 +324,7 @@ mod tests {
             test_cost: spread,
             alpha: 1.0,
             sigma: 0.0,
+            sigma_terms: None,
             q_loss: f64::NAN,
             cost_q_loss: f64::NAN,
             actor_loss: f64::NAN,

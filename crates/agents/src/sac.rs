@@ -9,7 +9,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::duals::{Alpha, CostLimitMode, CostLimitSchedule, Sigma};
+use crate::duals::{Alpha, CostLimitMode, CostLimitSchedule, PidTerms, Sigma, SigmaPid};
 use crate::encoder::EncoderConfig;
 use crate::error::{ConfigError, SacError, UpdateError};
 use crate::losses;
@@ -51,8 +51,11 @@ pub struct SacConfig {
     pub cost_limit_mode: CostLimitMode,
     /// Initial safety temperature sigma.
     pub initial_sigma: f64,
-    /// Learning rate of sigma, in sigma per unit of cost-critic excess per update.
+    /// Learning rate of sigma, in sigma per unit of cost-critic excess per update (the
+    /// integral gain of a PID controller).
     pub sigma_learning_rate: f64,
+    /// A PID Lagrangian for sigma (`{ kp, kd, smoothing }`); `None`: the plain update.
+    pub sigma_pid: Option<SigmaPid>,
 }
 
 fn limit_or_none<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
@@ -89,6 +92,7 @@ impl Default for SacConfig {
             cost_limit_mode: CostLimitMode::Discounted,
             initial_sigma: 0.0,
             sigma_learning_rate: 1e-3,
+            sigma_pid: None,
         }
     }
 }
@@ -126,6 +130,22 @@ impl SacConfig {
         positive("sigma_learning_rate", self.sigma_learning_rate)?;
         if self.batch_size == 0 {
             return Err(ConfigError::invalid("batch_size", "must be at least 1"));
+        }
+        if let Some(pid) = &self.sigma_pid {
+            for (field, v) in [("sigma_pid.kp", pid.kp), ("sigma_pid.kd", pid.kd)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(ConfigError::invalid(
+                        field,
+                        format!("must be >= 0, got {v}"),
+                    ));
+                }
+            }
+            if !(0.0..1.0).contains(&pid.smoothing) {
+                return Err(ConfigError::invalid(
+                    "sigma_pid.smoothing",
+                    format!("must lie in [0, 1), got {}", pid.smoothing),
+                ));
+            }
         }
         if !(self.initial_sigma.is_finite() && self.initial_sigma >= 0.0) {
             return Err(ConfigError::invalid(
@@ -337,7 +357,7 @@ impl Sac {
                 target: critic.valid(),
                 critic,
                 optim: optim(),
-                sigma: Sigma::new(config.initial_sigma),
+                sigma: Sigma::new(config.initial_sigma, config.sigma_learning_rate),
                 limit: d,
             }
         });
@@ -384,6 +404,12 @@ impl Sac {
     /// The safety temperature (0 when unconstrained).
     pub fn sigma(&self) -> f64 {
         self.safety.as_ref().map_or(0.0, |s| s.sigma.value())
+    }
+
+    /// The terms of sigma's last PID update, with a PID controller.
+    pub fn sigma_terms(&self) -> Option<PidTerms> {
+        self.config.sigma_pid?;
+        self.safety.as_ref().map(|s| s.sigma.terms())
     }
 
     /// Parameter counts per network.
@@ -606,9 +632,12 @@ impl Sac {
             actor_loss.cost_q_mean,
             threshold,
         ) {
-            safety
-                .sigma
-                .update(cost_q_mean, threshold, self.config.sigma_learning_rate);
+            safety.sigma.update(
+                cost_q_mean,
+                threshold,
+                self.config.sigma_learning_rate,
+                self.config.sigma_pid.as_ref(),
+            );
             stats.cost_q_loss = value;
             stats.cost_q_mean = cost_q_mean;
             stats.cost_threshold = threshold;

@@ -605,6 +605,7 @@ impl Trainer {
             test_cost: Spread::of(tests.iter().map(|e| e.cost)),
             alpha: self.sac.alpha(),
             sigma: self.sac.sigma(),
+            sigma_terms: self.sac.sigma_terms(),
             q_loss: mean(|s| s.q_loss),
             cost_q_loss: mean(|s| s.cost_q_loss),
             actor_loss: mean(|s| s.actor_loss),

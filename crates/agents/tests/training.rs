@@ -5,6 +5,7 @@ use polab_agents::events::{Event, Phase};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use polab_agents::duals::SigmaPid;
 use polab_agents::{Backend, EncoderKind, RunEnd, Sink, TrainConfig, TrainError, Trainer, VecSink};
 use polab_envs::{
     BoxSpace, Controller, Env, EnvSpec, Kind, Model, NativeEnv, Outcome, Params, Registry, Window,
@@ -44,13 +45,14 @@ fn results(events: &[Event]) -> Vec<String> {
         .filter_map(|e| match e {
             Event::Episode(r) => Some(format!("{r:?}")),
             Event::Epoch(r) => Some(format!(
-                "{} {} {} {:?} {} {} {} {}",
+                "{} {} {} {:?} {} {} {:?} {} {}",
                 r.epoch,
                 r.step,
                 r.train_return,
                 r.test_return,
                 r.alpha,
                 r.sigma,
+                r.sigma_terms,
                 r.q_loss,
                 r.actor_loss
             )),
@@ -74,13 +76,43 @@ fn the_same_seed_gives_the_same_run_and_another_seed_another() {
 
 #[test]
 fn a_resumed_run_continues_exactly_as_if_it_had_never_stopped() {
+    for pid in [
+        None,
+        Some(SigmaPid {
+            kp: 0.05,
+            kd: 0.02,
+            smoothing: 0.9,
+        }),
+    ] {
+        resumes_exactly(pid);
+    }
+}
+
+/// A constrained run stopped at a checkpoint and resumed equals the run straight through, with
+/// sigma's plain update or its PID controller (whose integral and average are checkpointed).
+fn resumes_exactly(pid: Option<SigmaPid>) {
     let registry = Registry::standard();
     let device = Backend::Cpu.device().expect("cpu");
     let mut config = tiny("POCanon16-v0", EncoderKind::Lstm);
     config.agent.cost_limit = Some(1.0);
+    config.agent.sigma_pid = pid;
     config.pretrain_policy = polab_agents::PretrainPolicy::Heuristic;
     config.pretrain_steps = 100; // the checkpoint at step 80 falls inside heuristic pre-training
     let straight = results(&run(config.clone(), &registry));
+    // The PID's terms are in every epoch's record, and only under a PID.
+    let logged = straight
+        .iter()
+        .filter(|r| r.contains("Some(PidTerms"))
+        .count();
+    let epochs = straight
+        .iter()
+        .filter(|r| !r.starts_with("EpisodeRecord"))
+        .count();
+    assert_eq!(
+        logged,
+        if pid.is_some() { epochs } else { 0 },
+        "{straight:?}"
+    );
 
     let dir = std::env::temp_dir().join(format!("polab-resume-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -351,6 +383,22 @@ fn invalid_settings_are_refused_before_training_naming_the_setting() {
         .err()
         .expect("refused");
     assert!(error.to_string().contains("gamma"), "{error}");
+    for (pid, field) in [
+        ((-1.0, 0.0, 0.5), "sigma_pid.kp"),
+        ((0.0, f64::NAN, 0.5), "sigma_pid.kd"),
+        ((0.1, 0.1, 1.0), "sigma_pid.smoothing"),
+    ] {
+        let mut config = tiny("POPendulum-v0", EncoderKind::Mlp);
+        config.agent.sigma_pid = Some(SigmaPid {
+            kp: pid.0,
+            kd: pid.1,
+            smoothing: pid.2,
+        });
+        let error = Trainer::new(config, &registry, &device, None)
+            .err()
+            .expect("refused");
+        assert!(error.to_string().contains(field), "{error}");
+    }
     let unknown = Trainer::new(
         tiny("NoSuchEnv-v0", EncoderKind::Mlp),
         &registry,

@@ -31,6 +31,12 @@ pub const TRAIN_COST: &str = "train/cost";
 pub const ALPHA: &str = "alpha";
 /// The safety temperature (Lagrange multiplier of the cost constraint) at the epoch's end.
 pub const SIGMA: &str = "sigma";
+/// A PID Lagrangian's proportional term in sigma, at the epoch's end.
+pub const SIGMA_P: &str = "sigma/p";
+/// Its integral term.
+pub const SIGMA_I: &str = "sigma/i";
+/// Its derivative term.
+pub const SIGMA_D: &str = "sigma/d";
 /// Mean loss of the twin critics over the epoch's updates.
 pub const LOSS_Q: &str = "loss/q";
 /// Mean loss of the twin cost critics over the epoch's updates.
@@ -102,7 +108,7 @@ const fn cost(name: &'static str, description: &'static str) -> Metric {
 }
 
 /// Every metric polab's runner records, in the order a person reads them.
-pub const ALL: [Metric; 29] = [
+pub const ALL: [Metric; 32] = [
     metric(TEST_RETURN, "mean return of the epoch's test episodes"),
     metric(TEST_RETURN_STD, "std of the epoch's test returns"),
     cost(TEST_COST, "mean cost of the epoch's test episodes"),
@@ -111,6 +117,9 @@ pub const ALL: [Metric; 29] = [
     cost(TRAIN_COST, "mean cost of the epoch's training episodes"),
     metric(ALPHA, "entropy temperature"),
     metric(SIGMA, "safety temperature (Lagrange multiplier)"),
+    metric(SIGMA_P, "sigma's proportional term (PID Lagrangian)"),
+    metric(SIGMA_I, "sigma's integral term (PID Lagrangian)"),
+    metric(SIGMA_D, "sigma's derivative term (PID Lagrangian)"),
     metric(LOSS_Q, "critics' loss"),
     metric(LOSS_COST_Q, "cost critics' loss"),
     metric(LOSS_ACTOR, "actor's loss"),

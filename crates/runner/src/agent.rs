@@ -74,6 +74,11 @@ impl Metrics {
                 p(metrics::TRAIN_COST, e.train_cost);
                 p(metrics::ALPHA, e.alpha);
                 p(metrics::SIGMA, e.sigma);
+                if let Some(t) = e.sigma_terms {
+                    p(metrics::SIGMA_P, t.p);
+                    p(metrics::SIGMA_I, t.i);
+                    p(metrics::SIGMA_D, t.d);
+                }
                 p(metrics::LOSS_Q, e.q_loss);
                 p(metrics::LOSS_COST_Q, e.cost_q_loss);
                 p(metrics::LOSS_ACTOR, e.actor_loss);
@@ -452,6 +457,7 @@ mod tests {
             test_cost: Spread::of([0.0, 0.0]),
             alpha: 0.5,
             sigma: 0.0,
+            sigma_terms: None,
             q_loss: 1.0,
             cost_q_loss: f64::NAN,
             actor_loss: -1.0,
