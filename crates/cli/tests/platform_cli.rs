@@ -713,6 +713,27 @@ steps = -5"#,
         .expect("valid");
     assert_eq!(e.jobs.queued, 24, "the shipped experiment expands");
     s.submitter.cancel(e.id).await.expect("cancelled");
+    let pid = include_str!("../../../experiments/platform/pid-lagrangian.toml");
+    let e = s
+        .submitter
+        .submit(&toml::from_str(pid).expect("toml"))
+        .await
+        .expect("valid");
+    assert_eq!(e.jobs.queued, 6, "two variants of three seeds");
+    let variants: Vec<Value> = s
+        .anonymous
+        .jobs(e.id)
+        .await
+        .expect("jobs")
+        .iter()
+        .map(|j| j.params["variant"].clone())
+        .collect();
+    assert_eq!(
+        variants.iter().filter(|v| *v == "PID").count(),
+        3,
+        "{variants:?}"
+    );
+    s.submitter.cancel(e.id).await.expect("cancelled");
     let spec = toml::from_str(TINY).expect("toml");
     let e = s.submitter.submit(&spec).await.expect("a valid one passes");
     let job = &s.anonymous.jobs(e.id).await.expect("jobs")[0];
