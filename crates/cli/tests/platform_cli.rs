@@ -306,6 +306,17 @@ async fn resume_on_another_machine(artifacts: Artifacts) {
         Some(previous.step),
         "resumed from the previous checkpoint"
     );
+    // It uploads its own checkpoints only, not again those of the attempt it resumed.
+    let uploaded: Vec<u64> = events
+        .iter()
+        .filter(|e| e.body["event"] == "uploaded")
+        .filter_map(|e| e.body["step"].as_u64())
+        .collect();
+    assert!(
+        !uploaded.is_empty() && uploaded.iter().all(|&step| step > previous.step),
+        "{uploaded:?} after {}",
+        previous.step
+    );
 
     // The final policy, downloaded by `polab eval`, plays the final evaluation again.
     let out = Command::new(POLAB)

@@ -130,11 +130,20 @@ struct ChannelSink {
     notes: mpsc::UnboundedSender<Value>,
 }
 
-impl Sink for ChannelSink {
-    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+impl ChannelSink {
+    /// Sends an event on to the uploader (an earlier attempt's, re-sent, goes this way alone:
+    /// its checkpoints are in the store already).
+    fn forward(&mut self, event: &Event) {
         if let Event::Epoch(e) = event {
             self.wall = e.wall_time;
         }
+        // The uploader outlives the trainer; a closed channel means the job is being abandoned.
+        let _ = self.events.send((event.clone(), self.wall));
+    }
+}
+
+impl Sink for ChannelSink {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
         if let Event::Checkpoint { step } = event {
             // A snapshot that cannot be taken (a full disk) costs this upload, not the run.
             match artifacts::snapshot(&self.dir, *step) {
@@ -146,8 +155,7 @@ impl Sink for ChannelSink {
                 }
             }
         }
-        // The uploader outlives the trainer; a closed channel means the job is being abandoned.
-        let _ = self.events.send((event.clone(), self.wall));
+        self.forward(event);
         Ok(())
     }
 }
@@ -340,7 +348,7 @@ pub(crate) async fn run(
             notes: notes_tx,
         };
         for event in &earlier {
-            channel.emit(event).map_err(|e| e.to_string())?;
+            channel.forward(event);
         }
         let mut file = FileSink::open(&trainer_dir).map_err(|e| e.to_string())?;
         let mut sink = polab_agents::events::Tee(vec![&mut file, &mut channel]);
