@@ -37,6 +37,11 @@ async fn upload(
         .await
 }
 
+/// The status of a call that must have been refused.
+fn refused<T: std::fmt::Debug>(result: Result<T, ClientError>) -> Option<StatusCode> {
+    result.expect_err("refused").status()
+}
+
 fn body(step: u64) -> Vec<u8> {
     format!("checkpoint at step {step}: ")
         .repeat(1000)
@@ -55,7 +60,7 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
         let claim = next_claim(&s, "w").await.expect("a claim");
 
         // A body that is not what its hash says is refused, and nothing is kept.
-        let refused = upload(
+        let wrong = upload(
             &s,
             &claim,
             ArtifactKind::Checkpoint,
@@ -66,19 +71,13 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
         .await
         .expect_err("a wrong hash");
         assert_eq!(
-            refused.status(),
+            wrong.status(),
             Some(StatusCode::UNPROCESSABLE_ENTITY),
             "{dialect:?}"
         );
-        assert!(
-            refused.to_string().contains("nothing was stored"),
-            "{refused}"
-        );
+        assert!(wrong.to_string().contains("nothing was stored"), "{wrong}");
         let bad = upload(&s, &claim, ArtifactKind::Checkpoint, 100, b"x", "abc").await;
-        assert_eq!(
-            bad.expect_err("no hash").status(),
-            Some(StatusCode::UNPROCESSABLE_ENTITY)
-        );
+        assert_eq!(refused(bad), Some(StatusCode::UNPROCESSABLE_ENTITY));
 
         let mut stored = Vec::new();
         for step in [100, 200, 300] {
@@ -109,10 +108,7 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
             .anonymous
             .download_artifact(stored[0].id, &mut Vec::new())
             .await;
-        assert_eq!(
-            gone.expect_err("pruned").status(),
-            Some(StatusCode::NOT_FOUND)
-        );
+        assert_eq!(refused(gone), Some(StatusCode::NOT_FOUND));
 
         // Downloads are whole, and carry their hash.
         let mut bytes = Vec::new();
@@ -160,10 +156,7 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
             .anonymous
             .download_policy(claim.execution_id, Some(250), &mut Vec::new())
             .await;
-        assert_eq!(
-            missing.expect_err("none at 250").status(),
-            Some(StatusCode::NOT_FOUND)
-        );
+        assert_eq!(refused(missing), Some(StatusCode::NOT_FOUND));
         let all = s
             .anonymous
             .execution_artifacts(claim.execution_id)
@@ -183,10 +176,7 @@ async fn uploads_are_fenced_checked_kept_few_and_downloaded_whole() {
             &sha256(&bytes),
         )
         .await;
-        assert_eq!(
-            late.expect_err("fenced").status(),
-            Some(StatusCode::CONFLICT)
-        );
+        assert_eq!(refused(late), Some(StatusCode::CONFLICT));
         let steps: Vec<u64> = s
             .anonymous
             .job_artifacts(claim.job_id, Some(ArtifactKind::Checkpoint))
@@ -236,16 +226,9 @@ async fn deleting_an_experiment_waits_for_its_jobs_and_takes_its_artifacts() {
         .expect("stored");
 
         let busy = admin.delete_experiment(experiment.id).await;
-        assert_eq!(
-            busy.expect_err("running").status(),
-            Some(StatusCode::CONFLICT),
-            "{dialect:?}"
-        );
+        assert_eq!(refused(busy), Some(StatusCode::CONFLICT), "{dialect:?}");
         let submitter = s.submitter.delete_experiment(experiment.id).await;
-        assert_eq!(
-            submitter.expect_err("not admin").status(),
-            Some(StatusCode::FORBIDDEN)
-        );
+        assert_eq!(refused(submitter), Some(StatusCode::FORBIDDEN));
 
         finish(&s, &claim, Outcome::Succeeded).await;
         admin
@@ -253,18 +236,12 @@ async fn deleting_an_experiment_waits_for_its_jobs_and_takes_its_artifacts() {
             .await
             .expect("deleted");
         let gone = s.anonymous.experiment(experiment.id).await;
-        assert_eq!(
-            gone.expect_err("deleted").status(),
-            Some(StatusCode::NOT_FOUND)
-        );
+        assert_eq!(refused(gone), Some(StatusCode::NOT_FOUND));
         let object = s
             .anonymous
             .download_artifact(mine.id, &mut Vec::new())
             .await;
-        assert_eq!(
-            object.expect_err("deleted").status(),
-            Some(StatusCode::NOT_FOUND)
-        );
+        assert_eq!(refused(object), Some(StatusCode::NOT_FOUND));
         let page = s
             .anonymous
             .executions(&polab_api::ExecutionFilter::default())
