@@ -134,8 +134,18 @@ impl Store {
     /// The artifacts of an execution's run: its job's, from this attempt and the earlier ones
     /// it resumed, newest step first.
     pub async fn execution_artifacts(&self, execution: ExecutionId) -> Result<Vec<Artifact>> {
-        let detail = self.execution(execution).await?;
-        self.job_artifacts(detail.execution.job_id, None).await
+        let job = self.job_of(execution).await?;
+        self.job_artifacts(job, None).await
+    }
+
+    /// The job an execution is an attempt at.
+    async fn job_of(&self, execution: ExecutionId) -> Result<JobId> {
+        let row = sqlx::query("SELECT job_id FROM executions WHERE id = $1")
+            .bind(execution.0)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no execution {execution}")))?;
+        Ok(JobId(row.try_get("job_id")?))
     }
 
     /// One artifact and where its bytes are.
@@ -152,8 +162,7 @@ impl Store {
 
     /// The policy of an execution's run at `step`, or its latest (the final one once it ended).
     pub async fn policy(&self, execution: ExecutionId, step: Option<u64>) -> Result<Located> {
-        let detail = self.execution(execution).await?;
-        let job = detail.execution.job_id;
+        let job = self.job_of(execution).await?;
         let row = sqlx::query(&format!(
             "SELECT {ARTIFACT_COLUMNS} FROM artifacts WHERE job_id = $1 AND kind = $2 \
              AND ($3 < 0 OR step = $3) ORDER BY step DESC, id DESC LIMIT 1"
