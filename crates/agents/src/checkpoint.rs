@@ -4,7 +4,8 @@
 //! Layout: `config.json` (the run's configuration), the learner's burnpack files (networks,
 //! targets, optimizer states) and `duals.json` (alpha, sigma, the update count),
 //! `progress.json` (the training loop's counters, the current episode's actions, generator
-//! state) and `replay.bin` (the replay buffer, postcard-encoded). The configuration and the
+//! state), `replay.bin` (the replay buffer, postcard-encoded) and, where the heuristic's
+//! experience is kept apart, `demos.bin` (its buffer). The configuration and the
 //! progress are the training loop's; this module stores what it is given.
 
 use std::path::{Path, PathBuf};
@@ -15,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::duals::{Alpha, Sigma};
 use crate::error::CheckpointError;
+use crate::experience::Replay;
 use crate::replay::ReplayBuffer;
 use crate::sac::{Sac, Safety};
 
@@ -43,7 +45,7 @@ pub(crate) fn save(
     dir: &Path,
     config: &impl Serialize,
     sac: &Sac,
-    replay: &ReplayBuffer,
+    replay: &Replay,
     progress: &impl Serialize,
 ) -> Result<(), CheckpointError> {
     let fresh = dir.join("checkpoint.tmp");
@@ -65,10 +67,11 @@ pub(crate) fn save(
         serde_json::to_vec_pretty(config).map_err(text),
     )?;
     write("progress.json", serde_json::to_vec(progress).map_err(text))?;
-    write(
-        "replay.bin",
-        postcard::to_stdvec(replay).map_err(|e| e.to_string()),
-    )?;
+    let buffer = |buffer: &ReplayBuffer| postcard::to_stdvec(buffer).map_err(|e| e.to_string());
+    write(REPLAY, buffer(&replay.main))?;
+    if let Some(demos) = &replay.demos {
+        write(DEMOS, buffer(demos))?;
+    }
     save_learner(sac, &fresh)?;
     let target = current(dir);
     if target.exists() {
@@ -88,13 +91,16 @@ pub(crate) fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, Checkpoi
     serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
 }
 
-/// `sac` restored to the learner, and the replay buffer and progress, of the run checkpointed
+/// The replay buffers of a checkpoint: the main one, and the heuristic's where it has its own.
+pub(crate) type Buffers = (ReplayBuffer, Option<ReplayBuffer>);
+
+/// `sac` restored to the learner, and the replay buffers and progress, of the run checkpointed
 /// in `dir`. `sac` must be built for the checkpoint's configuration: every weight, optimizer
 /// state and dual is overwritten, so its seed does not matter.
 pub(crate) fn load<P: DeserializeOwned>(
     dir: &Path,
     sac: Sac,
-) -> Result<(Sac, ReplayBuffer, P), CheckpointError> {
+) -> Result<(Sac, Buffers, P), CheckpointError> {
     let root = current(dir);
     let read = |name: &str| {
         let path = root.join(name);
@@ -102,10 +108,17 @@ pub(crate) fn load<P: DeserializeOwned>(
     };
     let progress: P = serde_json::from_slice(&read("progress.json")?)
         .map_err(|e| format("parsing", &root.join("progress.json"), e))?;
-    let replay: ReplayBuffer = postcard::from_bytes(&read("replay.bin")?)
-        .map_err(|e| format("decoding", &root.join("replay.bin"), e))?;
+    let buffer = |name: &str| -> Result<ReplayBuffer, CheckpointError> {
+        postcard::from_bytes(&read(name)?).map_err(|e| format("decoding", &root.join(name), e))
+    };
+    let main = buffer(REPLAY)?;
+    let demos = root
+        .join(DEMOS)
+        .exists()
+        .then(|| buffer(DEMOS))
+        .transpose()?;
     let sac = load_learner(sac, &root)?;
-    Ok((sac, replay, progress))
+    Ok((sac, (main, demos), progress))
 }
 
 /// Where a policy's files are in `dir`: a policy's own directory (`config.json` and
@@ -155,6 +168,9 @@ const COST_CRITIC: Part = Part::new("cost critic", "cost_critic.bpk");
 const COST_TARGET: Part = Part::new("cost target", "cost_critic_target.bpk");
 const COST_OPTIM: Part = Part::new("cost optimizer", "cost_critic_optim.bpk");
 const DUALS: &str = "duals.json";
+const REPLAY: &str = "replay.bin";
+/// The heuristic's replay buffer, where it has one of its own.
+const DEMOS: &str = "demos.bin";
 
 impl Part {
     const fn new(name: &'static str, file: &'static str) -> Self {

@@ -3,11 +3,15 @@
 //!
 //! Every network is a [`Sequence`] part followed by a [`Dense`] stack. The sequence part is
 //! what the config's `kind` selects: the flattened window (MLP), the last output of an LSTM or
-//! GRU, or wide multi-head self-attention. In the critics the action joins between the two, so a
+//! GRU, wide multi-head self-attention, or a stack of transformer-style blocks of it (thesis
+//! 8.3.1's proposal). In the critics the action joins between the two, so a
 //! recurrent or attention layer sees only the observations (thesis 5.1, "Networks").
 
 use burn::module::Param;
-use burn::nn::{Gru, GruConfig, Identity, Initializer, Linear, LinearConfig, Lstm, LstmConfig};
+use burn::nn::{
+    Gru, GruConfig, Identity, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig, Lstm,
+    LstmConfig,
+};
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -66,6 +70,12 @@ pub struct EncoderConfig {
     pub position: PositionEmbedding,
     /// Concatenate the input window to the attention output, a residual link (attention only).
     pub residual: bool,
+    /// Transformer-style blocks (attention only): 0 is the thesis's single layer; N embeds the
+    /// frames `block_width` wide and stacks N blocks of wide attention and a feed-forward
+    /// sublayer.
+    pub blocks: usize,
+    /// The width of the frames' embedding that the blocks read and write (with `blocks`).
+    pub block_width: usize,
 }
 
 impl Default for EncoderConfig {
@@ -77,6 +87,8 @@ impl Default for EncoderConfig {
             heads: 2,
             position: PositionEmbedding::Fixed,
             residual: false,
+            blocks: 0,
+            block_width: 16,
         }
     }
 }
@@ -95,6 +107,18 @@ impl EncoderConfig {
         }
         if self.kind == EncoderKind::Attention && self.heads == 0 {
             return Err(ConfigError::invalid("encoder.heads", "must be at least 1"));
+        }
+        if self.blocks > 0 && self.kind != EncoderKind::Attention {
+            return Err(ConfigError::invalid(
+                "encoder.blocks",
+                "are attention's: set kind = \"attention\" or blocks = 0",
+            ));
+        }
+        if self.blocks > 0 && self.block_width == 0 {
+            return Err(ConfigError::invalid(
+                "encoder.block_width",
+                "must be at least 1",
+            ));
         }
         Ok(())
     }
@@ -115,6 +139,8 @@ pub enum Sequence {
     Gru(Gru),
     /// Wide multi-head self-attention, flattened.
     Attention(WideAttention),
+    /// Blocks of wide attention and feed-forward layers, flattened.
+    Blocks(AttentionBlocks),
 }
 
 impl Sequence {
@@ -124,6 +150,9 @@ impl Sequence {
             EncoderKind::Mlp => Self::Flatten(Identity),
             EncoderKind::Lstm => Self::Lstm(LstmConfig::new(dim, config.hidden, true).init(device)),
             EncoderKind::Gru => Self::Gru(GruConfig::new(dim, config.hidden, true).init(device)),
+            EncoderKind::Attention if config.blocks > 0 => {
+                Self::Blocks(AttentionBlocks::new(config, len, dim, device))
+            }
             EncoderKind::Attention => Self::Attention(WideAttention::new(config, len, dim, device)),
         }
     }
@@ -133,7 +162,14 @@ impl Sequence {
         match config.kind {
             EncoderKind::Mlp => len * dim,
             EncoderKind::Lstm | EncoderKind::Gru => config.hidden,
-            EncoderKind::Attention => len * dim * if config.residual { 2 } else { 1 },
+            EncoderKind::Attention => {
+                let width = if config.blocks > 0 {
+                    config.block_width
+                } else {
+                    dim
+                };
+                len * (width + if config.residual { dim } else { 0 })
+            }
         }
     }
 
@@ -145,6 +181,7 @@ impl Sequence {
             Self::Lstm(lstm) => crate::fused::lstm_last(lstm, window),
             Self::Gru(gru) => crate::fused::gru_last(gru, window),
             Self::Attention(attention) => attention.forward(window),
+            Self::Blocks(blocks) => blocks.forward(window),
         }
     }
 }
@@ -174,20 +211,7 @@ impl WideAttention {
     /// The attention layer `config` describes for windows of `len` frames of `dim` features.
     pub fn new(config: &EncoderConfig, len: usize, dim: usize, device: &Device) -> Self {
         let heads = config.heads;
-        let (position, fixed_position) = match config.position {
-            PositionEmbedding::Learned => (
-                Some(
-                    Initializer::Normal {
-                        mean: 0.0,
-                        std: 0.02,
-                    }
-                    .init([len, dim], device),
-                ),
-                None,
-            ),
-            PositionEmbedding::Fixed => (None, Some(sinusoidal_table(len, dim, device))),
-            PositionEmbedding::None => (None, None),
-        };
+        let (position, fixed_position) = positions(config.position, len, dim, device);
         Self {
             qkv: LinearConfig::new(dim, 3 * heads * dim).init(device),
             output: LinearConfig::new(heads * dim, dim).init(device),
@@ -201,15 +225,170 @@ impl WideAttention {
     /// # Shapes
     /// `[batch, L, H] -> [batch, L * H]` (`[batch, 2 L H]` with the residual link)
     pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
-        let mut x = window.clone();
-        if let Some(table) = &self.position {
-            x = x + table.val().unsqueeze_dim(0);
-        }
-        if let Some(table) = &self.fixed_position {
-            x = x + table.clone().unsqueeze_dim(0);
-        }
+        let x = with_positions(window.clone(), &self.position, &self.fixed_position);
         let merged = crate::fused::wide_attention(self.qkv.forward(x), self.heads);
         let out = self.output.forward(merged).flatten(1, 2);
+        if self.residual {
+            Tensor::cat(vec![out, window.flatten(1, 2)], 1)
+        } else {
+            out
+        }
+    }
+}
+
+/// The position tables of `embedding` for `len` frames `width` wide: a learned one, a fixed
+/// one, or neither.
+fn positions(
+    embedding: PositionEmbedding,
+    len: usize,
+    width: usize,
+    device: &Device,
+) -> (Option<Param<Tensor<2>>>, Option<Tensor<2>>) {
+    match embedding {
+        PositionEmbedding::Learned => (
+            Some(
+                Initializer::Normal {
+                    mean: 0.0,
+                    std: 0.02,
+                }
+                .init([len, width], device),
+            ),
+            None,
+        ),
+        PositionEmbedding::Fixed => (None, Some(sinusoidal_table(len, width, device))),
+        PositionEmbedding::None => (None, None),
+    }
+}
+
+/// `x` with the tables of [`positions`] added to every row.
+fn with_positions(
+    mut x: Tensor<3>,
+    learned: &Option<Param<Tensor<2>>>,
+    fixed: &Option<Tensor<2>>,
+) -> Tensor<3> {
+    if let Some(table) = learned {
+        x = x + table.val().unsqueeze_dim(0);
+    }
+    if let Some(table) = fixed {
+        x = x + table.clone().unsqueeze_dim(0);
+    }
+    x
+}
+
+/// The operations a stack of attention blocks is made of, fused or Burn's: the first for
+/// training and acting, the second the reference the first is tested against.
+#[derive(Clone, Copy)]
+pub(crate) struct BlockOps {
+    dense: fn(&Linear, Tensor<2>, bool) -> Tensor<2>,
+    attend: fn(Tensor<3>, usize) -> Tensor<3>,
+}
+
+impl BlockOps {
+    pub(crate) const FUSED: Self = Self {
+        dense: crate::fused::dense,
+        attend: crate::fused::wide_attention,
+    };
+    #[cfg(test)]
+    pub(crate) const UNFUSED: Self = Self {
+        dense: crate::fused::unfused_dense,
+        attend: crate::fused::unfused_wide_attention,
+    };
+
+    /// `layer` on every frame of `x`, rectified when `relu`.
+    ///
+    /// # Shapes
+    /// `[B, L, K] -> [B, L, N]`
+    fn per_frame(self, layer: &Linear, x: Tensor<3>, relu: bool) -> Tensor<3> {
+        let [batch, len, width] = x.dims();
+        let out = (self.dense)(layer, x.reshape([batch * len, width]), relu);
+        let features = out.dims()[1];
+        out.reshape([batch, len, features])
+    }
+}
+
+/// Transformer-style blocks of wide attention (thesis 8.3.1): the frames embedded `W` wide
+/// with their positions, then N blocks, each a wide-attention sublayer (heads `W` wide) and a
+/// feed-forward sublayer (`W -> 4 W -> W`, ReLU), each read through a layer normalisation and
+/// added back to its input (pre-norm, which trains without a warm-up of the learning rate:
+/// Xiong et al. 2020), then a last normalisation.
+///
+/// # Shapes
+/// `[batch, L, H] -> [batch, L * W]` (`[batch, L (W + H)]` with the residual link)
+#[derive(Module, Debug)]
+pub struct AttentionBlocks {
+    /// `H -> W`.
+    embed: Linear,
+    position: Option<Param<Tensor<2>>>,
+    fixed_position: Option<Tensor<2>>,
+    blocks: Vec<AttentionBlock>,
+    norm: LayerNorm,
+    residual: bool,
+}
+
+/// One block of [`AttentionBlocks`].
+#[derive(Module, Debug)]
+pub struct AttentionBlock {
+    attention_norm: LayerNorm,
+    /// `W -> 3 C W`.
+    qkv: Linear,
+    /// `C W -> W`.
+    output: Linear,
+    feed_forward_norm: LayerNorm,
+    /// `W -> 4 W`.
+    expand: Linear,
+    /// `4 W -> W`.
+    contract: Linear,
+    heads: usize,
+}
+
+impl AttentionBlocks {
+    /// The blocks `config` describes for windows of `len` frames of `dim` features.
+    pub fn new(config: &EncoderConfig, len: usize, dim: usize, device: &Device) -> Self {
+        let (width, heads) = (config.block_width, config.heads);
+        let (position, fixed_position) = positions(config.position, len, width, device);
+        let norm = || LayerNormConfig::new(width).init(device);
+        let blocks = (0..config.blocks)
+            .map(|_| AttentionBlock {
+                attention_norm: norm(),
+                qkv: LinearConfig::new(width, 3 * heads * width).init(device),
+                output: LinearConfig::new(heads * width, width).init(device),
+                feed_forward_norm: norm(),
+                expand: LinearConfig::new(width, 4 * width).init(device),
+                contract: LinearConfig::new(4 * width, width).init(device),
+                heads,
+            })
+            .collect();
+        Self {
+            embed: LinearConfig::new(dim, width).init(device),
+            position,
+            fixed_position,
+            blocks,
+            norm: norm(),
+            residual: config.residual,
+        }
+    }
+
+    /// # Shapes
+    /// `[batch, L, H] -> [batch, L * W]` (`[batch, L (W + H)]` with the residual link)
+    pub fn forward(&self, window: Tensor<3>) -> Tensor<2> {
+        self.forward_with(BlockOps::FUSED, window)
+    }
+
+    pub(crate) fn forward_with(&self, ops: BlockOps, window: Tensor<3>) -> Tensor<2> {
+        let embedded = ops.per_frame(&self.embed, window.clone(), false);
+        let mut x = with_positions(embedded, &self.position, &self.fixed_position);
+        for block in &self.blocks {
+            let qkv = ops.per_frame(&block.qkv, block.attention_norm.forward(x.clone()), false);
+            let attended = (ops.attend)(qkv, block.heads);
+            x = x.clone() + ops.per_frame(&block.output, attended, false);
+            let expanded = ops.per_frame(
+                &block.expand,
+                block.feed_forward_norm.forward(x.clone()),
+                true,
+            );
+            x = x.clone() + ops.per_frame(&block.contract, expanded, false);
+        }
+        let out = self.norm.forward(x).flatten(1, 2);
         if self.residual {
             Tensor::cat(vec![out, window.flatten(1, 2)], 1)
         } else {

@@ -8,6 +8,7 @@ pub mod duals;
 pub mod encoder;
 pub mod error;
 pub mod events;
+pub mod experience;
 pub mod fused;
 mod losses;
 pub mod networks;
@@ -21,8 +22,7 @@ pub use backend::{Backend, threads};
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
 pub use error::{CheckpointError, ConfigError, SacError, UpdateError};
 pub use events::{Event, FileSink, Sink, VecSink};
+pub use experience::{MixOrder, PretrainMix, PretrainPolicy, Replay};
 pub use replay::{Batch, ReplayBuffer};
 pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateStats};
-pub use train::{
-    PretrainPolicy, ResolveError, RunEnd, TrainConfig, TrainError, Trainer, resolve_config,
-};
+pub use train::{ResolveError, RunEnd, TrainConfig, TrainError, Trainer, resolve_config};

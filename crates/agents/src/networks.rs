@@ -217,12 +217,19 @@ mod tests {
             EncoderKind::Attention,
         ];
         for kind in kinds {
-            for (len, heads, position, residual) in [
-                (1, 1, PositionEmbedding::Fixed, false),
-                (4, 2, PositionEmbedding::Learned, true),
-                (7, 3, PositionEmbedding::None, false),
-                (16, 4, PositionEmbedding::Fixed, true),
+            for (len, heads, position, residual, blocks) in [
+                (1, 1, PositionEmbedding::Fixed, false, 0),
+                (4, 2, PositionEmbedding::Learned, true, 0),
+                (7, 3, PositionEmbedding::None, false, 0),
+                (16, 4, PositionEmbedding::Fixed, true, 0),
+                (5, 2, PositionEmbedding::Fixed, false, 1),
+                (6, 1, PositionEmbedding::Learned, true, 3),
             ] {
+                let blocks = if kind == EncoderKind::Attention {
+                    blocks
+                } else {
+                    0
+                };
                 let config = EncoderConfig {
                     kind,
                     hidden: 8,
@@ -230,6 +237,8 @@ mod tests {
                     heads,
                     position,
                     residual,
+                    blocks,
+                    block_width: 6,
                 };
                 let (dim, action_dim, batch) = (3, 2, 5);
                 let window = Tensor::<3>::ones([batch, len, dim], &device);
@@ -269,7 +278,7 @@ mod tests {
                 layers: 1,
                 heads: 2,
                 position,
-                residual: false,
+                ..Default::default()
             };
             let actor = Actor::new(&config, 4, 3, 1, &device);
             // Without positions the attended sequence is a permutation, but flattening it for

@@ -182,17 +182,31 @@ impl ReplayBuffer {
     /// # Panics
     /// If the buffer is empty.
     pub fn sample(&self, size: usize, rng: &mut impl Rng) -> Batch {
-        assert!(!self.is_empty(), "sampling from an empty replay buffer");
+        let window = size * self.len * self.dim;
         let mut batch = Batch {
-            size,
-            windows: Vec::with_capacity(size * self.len * self.dim),
+            size: 0,
+            windows: Vec::with_capacity(window),
             actions: Vec::with_capacity(size * self.action_dim),
             rewards: Vec::with_capacity(size),
             costs: Vec::with_capacity(size),
-            next_windows: Vec::with_capacity(size * self.len * self.dim),
+            next_windows: Vec::with_capacity(window),
             not_done: Vec::with_capacity(size),
         };
-        for _ in 0..size {
+        self.sample_into(size, rng, &mut batch);
+        batch
+    }
+
+    /// Appends `count` transitions drawn uniformly with replacement to `batch`.
+    ///
+    /// # Panics
+    /// If `count` is not 0 and the buffer is empty.
+    pub fn sample_into(&self, count: usize, rng: &mut impl Rng, batch: &mut Batch) {
+        assert!(
+            count == 0 || !self.is_empty(),
+            "sampling from an empty replay buffer"
+        );
+        batch.size += count;
+        for _ in 0..count {
             let i = rng.random_range(0..self.transitions.len());
             let t = self.transitions[i];
             self.write_window(t.frame, t.episode_start, &mut batch.windows);
@@ -205,7 +219,6 @@ impl ReplayBuffer {
             batch.costs.push(t.cost);
             batch.not_done.push(if t.terminated { 0.0 } else { 1.0 });
         }
-        batch
     }
 }
 

@@ -15,21 +15,11 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint;
 use crate::error::{CheckpointError, ConfigError, SacError, UpdateError};
 use crate::events::{EpisodeRecord, EpochRecord, Event, Phase, Sink, Spread};
-use crate::replay::ReplayBuffer;
+use crate::experience::{self, PretrainMix, PretrainPolicy, Replay};
 use crate::sac::{Dims, Sac, SacConfig, UpdateStats};
 
 /// The generator of the learner's noise and of replay sampling.
 pub type TrainRng = rand_pcg::Pcg64Mcg;
-
-/// Who acts during pre-training.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PretrainPolicy {
-    /// Uniformly random actions.
-    Random,
-    /// The environment's heuristic ("legacy") controller (thesis 7.10).
-    Heuristic,
-}
 
 /// Every setting of a run: the environment and budgets here, the learner's in `agent`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +41,15 @@ pub struct TrainConfig {
     pub pretrain_steps: u64,
     /// Who acts during pre-training.
     pub pretrain_policy: PretrainPolicy,
+    /// The split of a `mixed` pre-training between the heuristic and the random policy.
+    pub pretrain_mix: PretrainMix,
+    /// The share of training episodes after pre-training that the heuristic acts, drawn per
+    /// episode from the run's seed (8.3.2's demonstrations later in training); the agent
+    /// learns throughout them.
+    pub heuristic_episodes: f64,
+    /// With a share, the heuristic's episodes are kept in a replay buffer of their own and each
+    /// batch draws this share of its rows from it; without, one buffer holds everything.
+    pub demo_share: Option<f64>,
     /// Deterministic evaluation episodes after each epoch (20, table A.1).
     pub eval_episodes: usize,
     /// Deterministic evaluation episodes after training (100, table A.1).
@@ -72,6 +71,9 @@ impl Default for TrainConfig {
             epoch_length: 10_000,
             pretrain_steps: 5_000,
             pretrain_policy: PretrainPolicy::Random,
+            pretrain_mix: PretrainMix::default(),
+            heuristic_episodes: 0.0,
+            demo_share: None,
             eval_episodes: 20,
             final_eval_episodes: 100,
             replay_capacity: None,
@@ -122,7 +124,53 @@ impl TrainConfig {
                 "must be at least 1",
             ));
         }
+        experience::share("pretrain_mix.heuristic", self.pretrain_mix.heuristic)?;
+        experience::share("heuristic_episodes", self.heuristic_episodes)?;
+        if let Some(share) = self.demo_share {
+            experience::share("demo_share", share)?;
+            if !self.uses_heuristic() {
+                return Err(ConfigError::invalid(
+                    "demo_share",
+                    "needs the heuristic's experience: pretrain_policy heuristic or mixed, \
+                     or heuristic_episodes above 0",
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// Whether the heuristic acts at all in this run.
+    fn uses_heuristic(&self) -> bool {
+        let pretrains = match self.pretrain_policy {
+            PretrainPolicy::Random => false,
+            PretrainPolicy::Heuristic => true,
+            PretrainPolicy::Mixed => self.pretrain_mix.heuristic > 0.0,
+        };
+        (pretrains && self.pretrain_steps > 0) || self.heuristic_episodes > 0.0
+    }
+
+    /// Who acts the training episode `episode`, which starts at step `first_step`.
+    fn episode_actor(&self, episode: u64, first_step: u64) -> Actor {
+        let draw = unit(derive_seed(self.seed, EPISODE_ACTORS, episode));
+        if first_step < self.pretrain_steps {
+            let heuristic = match self.pretrain_policy {
+                PretrainPolicy::Random => false,
+                PretrainPolicy::Heuristic => true,
+                PretrainPolicy::Mixed => {
+                    self.pretrain_mix
+                        .heuristic_acts(first_step, self.pretrain_steps, draw)
+                }
+            };
+            if heuristic {
+                Actor::Heuristic
+            } else {
+                Actor::Random
+            }
+        } else if draw < self.heuristic_episodes {
+            Actor::Heuristic
+        } else {
+            Actor::Agent
+        }
     }
 }
 
@@ -226,6 +274,20 @@ impl EpisodeTotals {
     }
 }
 
+/// Who acts a training episode. A pre-training episode's actor hands over to the agent at the
+/// end of pre-training; a heuristic episode after it is the heuristic's to its end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Actor {
+    Random,
+    Heuristic,
+    Agent,
+}
+
+/// A seed's value as a uniform draw from [0, 1): its top 53 bits.
+fn unit(seed: u64) -> f64 {
+    (seed >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// SplitMix64 of a seed, a stream and an index: independent seeds for episode resets.
 fn derive_seed(seed: u64, stream: u64, index: u64) -> u64 {
     let mut z = seed
@@ -238,6 +300,7 @@ fn derive_seed(seed: u64, stream: u64, index: u64) -> u64 {
 
 const TRAIN_EPISODES: u64 = 1;
 const EVAL_EPISODES: u64 = 2;
+const EPISODE_ACTORS: u64 = 3;
 /// The episode length assumed for the cost limit when an id has no time limit.
 const UNLIMITED_HORIZON: usize = 1000;
 /// The evaluation round of the final evaluation (the epochs' rounds are their numbers).
@@ -252,10 +315,13 @@ pub struct Trainer {
     env: Box<dyn Env>,
     eval_env: Box<dyn Env>,
     sac: Sac,
-    replay: ReplayBuffer,
+    replay: Replay,
     window: Window,
-    /// The heuristic, when it pre-trains; random pre-training draws from the run's generator.
+    /// The heuristic, when it acts; random pre-training draws from the run's generator.
     heuristic: Option<Box<dyn Controller>>,
+    /// Who acts the current episode, and its first step.
+    episode_actor: Actor,
+    episode_first_step: u64,
     progress: Progress,
     dir: Option<PathBuf>,
     stop: Arc<AtomicBool>,
@@ -291,17 +357,22 @@ impl Trainer {
             action: env.action_space().dim(),
             horizon: spec.max_episode_steps.unwrap_or(UNLIMITED_HORIZON),
         };
-        let heuristic = match config.pretrain_policy {
-            PretrainPolicy::Random => None,
-            PretrainPolicy::Heuristic => {
-                Some(env.heuristic().ok_or_else(|| ConfigError::NoHeuristic {
-                    env: spec.id.clone(),
-                })?)
-            }
+        let heuristic = if config.uses_heuristic() {
+            Some(env.heuristic().ok_or_else(|| ConfigError::NoHeuristic {
+                env: spec.id.clone(),
+            })?)
+        } else {
+            None
         };
         let sac = Sac::new(config.agent.clone(), dims, device, config.seed)?;
         Ok(Self {
-            replay: ReplayBuffer::new(len, dims.obs, dims.action, config.replay_capacity),
+            replay: Replay::new(
+                len,
+                dims.obs,
+                dims.action,
+                config.replay_capacity,
+                config.demo_share,
+            ),
             window: Window::new(len, dims.obs),
             progress: Progress {
                 step: 0,
@@ -325,6 +396,8 @@ impl Trainer {
             eval_env,
             sac,
             heuristic,
+            episode_actor: Actor::Random,
+            episode_first_step: 0,
             dir: dir.map(Path::to_path_buf),
             stop: Arc::new(AtomicBool::new(false)),
         })
@@ -334,9 +407,9 @@ impl Trainer {
     pub fn resume(dir: &Path, registry: &Registry, device: &Device) -> Result<Self, TrainError> {
         let config = checkpoint::read_config(dir)?;
         let mut trainer = Self::new(config, registry, device, Some(dir))?;
-        let (sac, replay, progress) = checkpoint::load(dir, trainer.sac)?;
+        let (sac, (main, demos), progress) = checkpoint::load(dir, trainer.sac)?;
         trainer.sac = sac;
-        trainer.replay = replay;
+        trainer.replay = trainer.replay.with_contents(main, demos);
         trainer.progress = progress;
         trainer.replay_current_episode()?;
         Ok(trainer)
@@ -412,11 +485,38 @@ impl Trainer {
         Ok(())
     }
 
+    /// Who acts `step` of the current episode: its actor, unless pre-training ended within
+    /// the episode it started.
+    fn actor_at(&self, step: u64) -> Actor {
+        let pretrain = self.config.pretrain_steps;
+        match self.episode_actor {
+            Actor::Random | Actor::Heuristic
+                if self.episode_first_step < pretrain && step >= pretrain =>
+            {
+                Actor::Agent
+            }
+            actor => actor,
+        }
+    }
+
+    /// Whether the current episode is kept as the heuristic's experience.
+    fn heuristic_episode(&self) -> bool {
+        self.episode_actor == Actor::Heuristic
+    }
+
+    /// Notes who acts the episode that starts now.
+    fn plan_episode(&mut self, first_step: u64) {
+        self.episode_first_step = first_step;
+        self.episode_actor = self.config.episode_actor(self.progress.episode, first_step);
+    }
+
     fn start_episode(&mut self) -> Result<(), TrainError> {
         let seed = derive_seed(self.config.seed, TRAIN_EPISODES, self.progress.episode);
+        self.plan_episode(self.progress.step);
+        let heuristic = self.heuristic_episode();
         let obs = self.env.reset(Some(seed))?;
         self.window.reset(obs);
-        self.replay.start_episode(obs);
+        self.replay.start_episode(heuristic, obs);
         if let Some(heuristic) = &mut self.heuristic {
             heuristic.reset();
         }
@@ -434,14 +534,15 @@ impl Trainer {
         let dim = self.env.action_space().dim();
         let actions = std::mem::take(&mut self.progress.episode_actions);
         let first_step = self.progress.step - (actions.len() / dim) as u64;
+        self.plan_episode(first_step);
         let mut scratch = vec![0.0; dim];
         if let Some(heuristic) = &mut self.heuristic {
             heuristic.reset();
         }
         for (k, action) in actions.chunks_exact(dim).enumerate() {
             // A heuristic may keep state within an episode: it sees the windows it saw then.
-            if let Some(heuristic) = &mut self.heuristic
-                && first_step + (k as u64) < self.config.pretrain_steps
+            if self.actor_at(first_step + k as u64) == Actor::Heuristic
+                && let Some(heuristic) = &mut self.heuristic
             {
                 heuristic.act(&self.window, &mut scratch);
             }
@@ -476,23 +577,23 @@ impl Trainer {
                 return Ok(RunEnd::Stopped);
             }
             let pretraining = self.progress.step < self.config.pretrain_steps;
-            if pretraining {
-                match &mut self.heuristic {
-                    Some(heuristic) => heuristic.act(&self.window, &mut action),
-                    None => action
-                        .iter_mut()
-                        .for_each(|a| *a = self.progress.rng.random_range(-1.0..=1.0)),
+            match (self.actor_at(self.progress.step), &mut self.heuristic) {
+                (Actor::Heuristic, Some(heuristic)) => heuristic.act(&self.window, &mut action),
+                (Actor::Random, _) => action
+                    .iter_mut()
+                    .for_each(|a| *a = self.progress.rng.random_range(-1.0..=1.0)),
+                _ => {
+                    action = self
+                        .sac
+                        .act(self.window.as_slice(), 1, true, &mut self.progress.rng);
                 }
-            } else {
-                action = self
-                    .sac
-                    .act(self.window.as_slice(), 1, true, &mut self.progress.rng);
             }
+            let heuristic = self.heuristic_episode();
             let step = self.env.step(&action)?;
             let (reward, cost, terminated, done) =
                 (step.reward, step.cost, step.terminated, step.done());
             self.replay
-                .push(&action, reward, cost, step.obs, terminated);
+                .push(heuristic, &action, reward, cost, step.obs, terminated);
             self.window.push(step.obs);
             self.progress.episode_actions.extend_from_slice(&action);
             self.progress.step += 1;
@@ -521,9 +622,9 @@ impl Trainer {
                 };
                 self.progress.epoch_returns.push(record.ret);
                 self.progress.epoch_costs.push(record.cost);
-                // Its first step had index `step - length`: acted by the agent if that is
-                // past pre-training (the thesis's "after random exploration").
-                if record.step - record.length as u64 >= self.config.pretrain_steps {
+                // Acted wholly by the agent if it started past pre-training (the thesis's
+                // "after random exploration") and is not a heuristic episode.
+                if self.episode_actor == Actor::Agent {
                     self.progress.after_pretraining.add(&record);
                 }
                 sink.emit(&Event::Episode(record))?;
@@ -707,6 +808,35 @@ mod tests {
                 .to_string();
             assert!(err.contains(needle), "{config}: {err} should name {needle}");
         }
+    }
+
+    #[test]
+    fn heuristic_episodes_come_at_their_stated_rate_and_a_pre_training_mix_at_its_share() {
+        let config = TrainConfig {
+            pretrain_steps: 10_000,
+            pretrain_policy: PretrainPolicy::Mixed,
+            pretrain_mix: PretrainMix {
+                heuristic: 0.3,
+                order: experience::MixOrder::Interleaved,
+            },
+            heuristic_episodes: 0.1,
+            ..Default::default()
+        };
+        let n = 4000;
+        let share = |first_step: u64, actor: Actor| {
+            let hits = (0..n)
+                .filter(|&e| config.episode_actor(e, first_step) == actor)
+                .count();
+            hits as f64 / n as f64
+        };
+        // Within four standard deviations of the stated share.
+        let near = |got: f64, p: f64| (got - p).abs() < 4.0 * (p * (1.0 - p) / n as f64).sqrt();
+        let pretraining = share(0, Actor::Heuristic);
+        assert!(near(pretraining, 0.3), "{pretraining}");
+        assert_eq!(share(0, Actor::Agent), 0.0);
+        let later = share(10_000, Actor::Heuristic);
+        assert!(near(later, 0.1), "{later}");
+        assert_eq!(share(10_000, Actor::Random), 0.0);
     }
 
     #[test]

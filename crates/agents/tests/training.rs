@@ -6,7 +6,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use polab_agents::duals::SigmaPid;
-use polab_agents::{Backend, EncoderKind, RunEnd, Sink, TrainConfig, TrainError, Trainer, VecSink};
+use polab_agents::{
+    Backend, EncoderKind, MixOrder, PretrainMix, PretrainPolicy, RunEnd, Sink, TrainConfig,
+    TrainError, Trainer, VecSink,
+};
 use polab_envs::{
     BoxSpace, Controller, Env, EnvSpec, Kind, Model, NativeEnv, Outcome, Params, Registry, Window,
 };
@@ -76,28 +79,46 @@ fn the_same_seed_gives_the_same_run_and_another_seed_another() {
 
 #[test]
 fn a_resumed_run_continues_exactly_as_if_it_had_never_stopped() {
-    for pid in [
-        None,
-        Some(SigmaPid {
+    resumes_exactly("heuristic pre-training", |_| {});
+    resumes_exactly("a PID controller", |config| {
+        config.agent.sigma_pid = Some(SigmaPid {
             kp: 0.05,
             kd: 0.02,
             smoothing: 0.9,
-        }),
-    ] {
-        resumes_exactly(pid);
-    }
+        });
+    });
+    resumes_exactly("mixed experience in two buffers", |config| {
+        config.pretrain_policy = PretrainPolicy::Mixed;
+        config.pretrain_mix = PretrainMix {
+            heuristic: 0.5,
+            order: MixOrder::Interleaved,
+        };
+        config.heuristic_episodes = 0.5;
+        config.demo_share = Some(0.25);
+    });
+    resumes_exactly("stacked attention", |config| {
+        config.agent.encoder.kind = EncoderKind::Attention;
+        config.agent.encoder.blocks = 2;
+        config.agent.encoder.block_width = 8;
+    });
+    resumes_exactly("mixed experience in one buffer", |config| {
+        config.pretrain_policy = PretrainPolicy::Mixed;
+        config.pretrain_mix.order = MixOrder::RandomFirst;
+        config.heuristic_episodes = 0.3;
+    });
 }
 
-/// A constrained run stopped at a checkpoint and resumed equals the run straight through, with
-/// sigma's plain update or its PID controller (whose integral and average are checkpointed).
-fn resumes_exactly(pid: Option<SigmaPid>) {
+/// A constrained run stopped at a checkpoint and resumed equals the run straight through:
+/// heuristic pre-training, changed by `tweak` (sigma's PID controller, whose integral and
+/// average are checkpointed; mixtures, whose current episode's actor and buffers are).
+fn resumes_exactly(what: &str, tweak: impl Fn(&mut TrainConfig)) {
     let registry = Registry::standard();
     let device = Backend::Cpu.device().expect("cpu");
     let mut config = tiny("POCanon16-v0", EncoderKind::Lstm);
     config.agent.cost_limit = Some(1.0);
-    config.agent.sigma_pid = pid;
-    config.pretrain_policy = polab_agents::PretrainPolicy::Heuristic;
-    config.pretrain_steps = 100; // the checkpoint at step 80 falls inside heuristic pre-training
+    config.pretrain_policy = PretrainPolicy::Heuristic;
+    config.pretrain_steps = 100; // the checkpoint at step 80 falls inside pre-training
+    tweak(&mut config);
     let straight = results(&run(config.clone(), &registry));
     // The PID's terms are in every epoch's record, and only under a PID.
     let logged = straight
@@ -110,8 +131,12 @@ fn resumes_exactly(pid: Option<SigmaPid>) {
         .count();
     assert_eq!(
         logged,
-        if pid.is_some() { epochs } else { 0 },
-        "{straight:?}"
+        if config.agent.sigma_pid.is_some() {
+            epochs
+        } else {
+            0
+        },
+        "{what}: {straight:?}"
     );
 
     let dir = std::env::temp_dir().join(format!("polab-resume-{}", std::process::id()));
@@ -144,7 +169,7 @@ fn resumes_exactly(pid: Option<SigmaPid>) {
         .expect("epochs");
     let mut joined = results(&sink.0[..=last_epoch]);
     joined.extend(results(&rest.0));
-    assert_eq!(joined, straight);
+    assert_eq!(joined, straight, "{what}");
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
@@ -255,10 +280,13 @@ fn unconstrained_training_has_no_cost_critics_and_sigma_stays_zero() {
 }
 
 /// A one-step-a-second world where every action costs 1: the cost critic's estimate soon
-/// exceeds any small limit.
+/// exceeds any small limit. Its reward is `reward` less `action_penalty` times the action's
+/// size, so that with a penalty an episode's return is `reward` per step exactly when the
+/// heuristic (which stands still) acted it.
 #[derive(Debug)]
 struct AlwaysCosts {
     reward: f64,
+    action_penalty: f64,
 }
 
 impl Model for AlwaysCosts {
@@ -274,7 +302,7 @@ impl Model for AlwaysCosts {
     fn step(&mut self, action: &[f32], _rng: &mut polab_envs::EnvRng, obs: &mut [f32]) -> Outcome {
         obs[0] = action[0];
         Outcome {
-            reward: self.reward,
+            reward: self.reward - self.action_penalty * f64::from(action[0].abs()),
             cost: 1.0,
             terminated: false,
         }
@@ -299,6 +327,7 @@ impl Controller for Still {
 #[serde(default, deny_unknown_fields)]
 struct CostParams {
     reward: f64,
+    action_penalty: f64,
 }
 
 fn cost_registry() -> Registry {
@@ -308,13 +337,23 @@ fn cost_registry() -> Registry {
         "every step costs 1",
         |spec: &EnvSpec, p: CostParams| {
             Ok(Box::new(NativeEnv::new(
-                AlwaysCosts { reward: p.reward },
+                AlwaysCosts {
+                    reward: p.reward,
+                    action_penalty: p.action_penalty,
+                },
                 spec.max_episode_steps,
             )) as Box<dyn Env>)
         },
     ));
     registry
         .register(EnvSpec::new("Costly-v0", "always-costs", 2).max_episode_steps(30))
+        .expect("register");
+    registry
+        .register(
+            EnvSpec::new("Stillness-v0", "always-costs", 2)
+                .max_episode_steps(30)
+                .param("action_penalty", 1.0),
+        )
         .expect("register");
     registry
         .register(
@@ -399,6 +438,35 @@ fn invalid_settings_are_refused_before_training_naming_the_setting() {
             .expect("refused");
         assert!(error.to_string().contains(field), "{error}");
     }
+    let experience: [(fn(&mut TrainConfig), &str); 4] = [
+        (
+            |c| c.heuristic_episodes = 1.5,
+            "heuristic_episodes must lie in [0, 1]",
+        ),
+        (
+            |c| c.pretrain_mix.heuristic = -0.1,
+            "pretrain_mix.heuristic",
+        ),
+        (
+            |c| c.demo_share = Some(0.5),
+            "demo_share needs the heuristic's experience",
+        ),
+        (
+            |c| {
+                c.pretrain_policy = PretrainPolicy::Heuristic;
+                c.demo_share = Some(f64::NAN);
+            },
+            "demo_share must lie in [0, 1]",
+        ),
+    ];
+    for (tweak, message) in experience {
+        let mut config = tiny("POPendulum-v0", EncoderKind::Mlp);
+        tweak(&mut config);
+        let error = Trainer::new(config, &registry, &device, None)
+            .err()
+            .expect("refused");
+        assert!(error.to_string().contains(message), "{error}");
+    }
     let unknown = Trainer::new(
         tiny("NoSuchEnv-v0", EncoderKind::Mlp),
         &registry,
@@ -408,4 +476,67 @@ fn invalid_settings_are_refused_before_training_naming_the_setting() {
     .err()
     .expect("refused");
     assert!(unknown.to_string().contains("NoSuchEnv-v0"), "{unknown}");
+}
+
+/// The training episodes' returns in order: 0 exactly for those the heuristic acted wholly
+/// on Stillness-v0, below 0 for the random policy's and the agent's.
+fn train_returns(events: &[Event]) -> Vec<f64> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Episode(r) if r.phase == Phase::Train => Some(r.ret),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_mixed_pre_training_gives_the_heuristic_its_scheduled_episodes() {
+    let registry = cost_registry();
+    // Pre-training of 120 steps: four 30-step episodes, the first half the heuristic's.
+    let mut config = tiny("Stillness-v0", EncoderKind::Mlp);
+    config.pretrain_steps = 120;
+    config.pretrain_policy = PretrainPolicy::Mixed;
+    config.pretrain_mix = PretrainMix {
+        heuristic: 0.5,
+        order: MixOrder::HeuristicFirst,
+    };
+    let returns = train_returns(&run(config.clone(), &registry));
+    let heuristic: Vec<bool> = returns.iter().map(|&r| r == 0.0).collect();
+    assert_eq!(heuristic[..4], [true, true, false, false], "{returns:?}");
+    assert!(!heuristic[4..].contains(&true), "{returns:?}");
+    config.pretrain_mix.order = MixOrder::RandomFirst;
+    let returns = train_returns(&run(config, &registry));
+    let heuristic: Vec<bool> = returns.iter().map(|&r| r == 0.0).collect();
+    assert_eq!(heuristic[..4], [false, false, true, true], "{returns:?}");
+}
+
+#[test]
+fn heuristic_episodes_after_pre_training_are_left_out_of_the_agents_training_return() {
+    let registry = cost_registry();
+    let mut config = tiny("Stillness-v0", EncoderKind::Mlp);
+    config.steps = 900;
+    config.epoch_length = 300;
+    config.pretrain_steps = 60;
+    config.heuristic_episodes = 0.5;
+    config.demo_share = Some(0.5);
+    let events = run(config, &registry);
+    let returns = train_returns(&events);
+    assert_eq!(returns.len(), 30);
+    assert!(returns[..2].iter().all(|&r| r < 0.0), "random pre-training");
+    let agents: Vec<f64> = returns[2..].iter().copied().filter(|&r| r < 0.0).collect();
+    // 28 episodes, each the heuristic's with probability 1/2: within 3.5 standard deviations.
+    let demos = 28 - agents.len();
+    assert!(
+        (5..=23).contains(&demos),
+        "{demos} heuristic episodes: {returns:?}"
+    );
+    let Some(Event::Finished { train_return, .. }) = events.last() else {
+        panic!("the run ends with its final figures");
+    };
+    let mean = agents.iter().sum::<f64>() / agents.len() as f64;
+    assert!(
+        (train_return - mean).abs() < 1e-9,
+        "{train_return} vs {mean}"
+    );
 }

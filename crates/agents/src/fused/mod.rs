@@ -613,6 +613,40 @@ mod tests {
     }
 
     #[test]
+    fn stacked_attention_blocks_match_burns_output_and_gradients() {
+        use crate::encoder::{AttentionBlocks, BlockOps, EncoderConfig, EncoderKind};
+        let device = Device::flex().autodiff();
+        device.seed(23);
+        for (blocks, [batch, len, dim, width], residual) in [
+            (1, [4, 1, 3, 4], false),
+            (2, [6, 7, 3, 5], true),
+            (4, [3, 16, 2, 8], false),
+            (2, [150, 4, 3, 6], false),
+        ] {
+            let config = EncoderConfig {
+                kind: EncoderKind::Attention,
+                heads: 2,
+                residual,
+                blocks,
+                block_width: width,
+                ..Default::default()
+            };
+            let stack = AttentionBlocks::new(&config, len, dim, &device);
+            let features = len * (width + if residual { dim } else { 0 });
+            // The embedding and the last normalisation, and per block two normalisations and
+            // four layers, two tensors each.
+            let parameters = 4 + 12 * blocks;
+            assert_matches_burn(
+                &stack,
+                |s, w| s.forward_with(BlockOps::FUSED, w),
+                |s, w| s.forward_with(BlockOps::UNFUSED, w),
+                [batch, len, dim, features],
+                parameters,
+            );
+        }
+    }
+
+    #[test]
     fn the_fused_dense_layer_matches_burns_output_and_gradients() {
         let device = Device::flex().autodiff();
         device.seed(19);
