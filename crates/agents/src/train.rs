@@ -1,6 +1,7 @@
 //! The training loop (thesis algorithm 1 around the learner): pre-training steps by the random or
-//! the heuristic policy, then one gradient step per environment step, epochs of fixed length,
-//! deterministic evaluation after each epoch and at the end, checkpoints, and an event stream.
+//! the heuristic policy or a mixture of both (the mixtures and replay buffers: `experience`),
+//! then one gradient step per environment step, epochs of fixed length, deterministic
+//! evaluation after each epoch and at the end, checkpoints, and an event stream.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

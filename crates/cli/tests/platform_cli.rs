@@ -716,35 +716,55 @@ steps = -5"#,
             "{err} should name {needle}"
         );
     }
-    let shipped = include_str!("../../../experiments/platform/canon-encoders.toml");
-    let e = s
-        .submitter
-        .submit(&toml::from_str(shipped).expect("toml"))
-        .await
-        .expect("valid");
-    assert_eq!(e.jobs.queued, 24, "the shipped experiment expands");
-    s.submitter.cancel(e.id).await.expect("cancelled");
-    let pid = include_str!("../../../experiments/platform/pid-lagrangian.toml");
-    let e = s
-        .submitter
-        .submit(&toml::from_str(pid).expect("toml"))
-        .await
-        .expect("valid");
-    assert_eq!(e.jobs.queued, 6, "two variants of three seeds");
-    let variants: Vec<Value> = s
-        .anonymous
-        .jobs(e.id)
-        .await
-        .expect("jobs")
-        .iter()
-        .map(|j| j.params["variant"].clone())
-        .collect();
-    assert_eq!(
-        variants.iter().filter(|v| *v == "PID").count(),
-        3,
-        "{variants:?}"
-    );
-    s.submitter.cancel(e.id).await.expect("cancelled");
+    // Every shipped experiment is accepted and expands to its grid, variants and seeds: so
+    // many jobs, so many of them of the variant named (of none: no variants).
+    for (shipped, jobs, variant, of_variant) in [
+        (
+            include_str!("../../../experiments/platform/canon-encoders.toml"),
+            24,
+            None,
+            24,
+        ),
+        (
+            include_str!("../../../experiments/platform/pid-lagrangian.toml"),
+            6,
+            Some("PID"),
+            3,
+        ),
+        (
+            include_str!("../../../experiments/platform/pid-lagrangian-halfcheetah.toml"),
+            6,
+            Some("PID"),
+            3,
+        ),
+        (
+            include_str!("../../../experiments/platform/mixed-pretraining.toml"),
+            16,
+            Some("demonstrations"),
+            4,
+        ),
+        (
+            include_str!("../../../experiments/platform/stacked-attention.toml"),
+            4,
+            None,
+            4,
+        ),
+    ] {
+        let spec: polab_api::ExperimentSpec = toml::from_str(shipped).expect("toml");
+        let e = s.submitter.submit(&spec).await.expect("valid");
+        assert_eq!(e.jobs.queued, jobs, "{}", spec.name);
+        let variants: Vec<Value> = s
+            .anonymous
+            .jobs(e.id)
+            .await
+            .expect("jobs")
+            .iter()
+            .map(|j| j.params["variant"].clone())
+            .collect();
+        let named = variants.iter().filter(|v| v.as_str() == variant).count();
+        assert_eq!(named, of_variant, "{}: {variants:?}", spec.name);
+        s.submitter.cancel(e.id).await.expect("cancelled");
+    }
     let spec = toml::from_str(TINY).expect("toml");
     let e = s.submitter.submit(&spec).await.expect("a valid one passes");
     let job = &s.anonymous.jobs(e.id).await.expect("jobs")[0];
