@@ -1,9 +1,9 @@
 """The figures of issue 22's comparisons, read from a polab server through polab's client: per
-group of an experiment's finished executions (seeds collapsed), mean ± std of the final test
+group of an experiment's succeeded executions (seeds collapsed), mean ± std of the final test
 return and cost, Z (the cost of every training step), the evaluations whose mean test cost
 exceeded the cost limit d, sigma's oscillation (its standard deviation over the second half of
-the epochs) and the learning epochs' steps per second (the first epoch, pre-training's, left
-out).
+the epochs) and the steps per second of the epochs wholly after pre-training (one update a
+step).
 
 Usage: python bench/extensions_report.py --server URL --token T --experiment ID
        [--group-by variant] [--group-by env] ...
@@ -24,15 +24,15 @@ from polab.types import Execution
 FINALS = ["final/test/return", "final/test/cost", "final/cumulative/cost"]
 
 
-def spread(values: Sequence[float]) -> str:
+def spread(values: Sequence[float], digits: int = 1) -> str:
     """Mean ± sample standard deviation, or the one value."""
     finite = [v for v in values if not math.isnan(v)]
     if not finite:
         return "-"
     mean = statistics.fmean(finite)
     if len(finite) == 1:
-        return f"{mean:.1f}"
-    return f"{mean:.1f} ± {statistics.stdev(finite):.1f}"
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {statistics.stdev(finite):.{digits}f}"
 
 
 def setting(execution: Execution, config: dict[str, Any], path: str) -> Any:
@@ -56,7 +56,9 @@ def figures(client: polab.Client, execution: Execution, config: dict[str, Any]) 
     sigma = client.series(execution["id"], "sigma")["value"]
     second_half = sigma[len(sigma) // 2 :]
     row["sigma std"] = statistics.pstdev(second_half) if limit is not None and second_half else math.nan
-    speeds = client.series(execution["id"], "steps_per_second")["value"][1:]
+    # The epochs wholly after pre-training: one update per step.
+    learning_from = -(-int(config["pretrain_steps"]) // int(config["epoch_length"]))
+    speeds = client.series(execution["id"], "steps_per_second")["value"][learning_from:]
     row["steps/s"] = statistics.fmean(speeds) if speeds else math.nan
     return row
 
@@ -71,7 +73,7 @@ def main() -> None:
     group_by = args.group_by or ["variant"]
 
     with polab.Client(args.server, token=args.token) as client:
-        page = client.executions(experiment=args.experiment, state="finished", columns=FINALS, limit=1000)
+        page = client.executions(experiment=args.experiment, state="succeeded", columns=FINALS, limit=1000)
         groups: dict[tuple[Any, ...], list[dict[str, float]]] = defaultdict(list)
         for execution in page["items"]:
             config = client.execution(execution["id"])["config"]
@@ -83,7 +85,8 @@ def main() -> None:
     print("| " + " | ".join([*group_by, *columns]) + " |")
     print("|" + "---|" * (len(group_by) + len(columns)))
     for key, rows in sorted(groups.items(), key=lambda item: str(item[0])):
-        cells = [str(len(rows)), *(spread([row[name] for row in rows]) for name in names)]
+        digits = {"sigma std": 2}
+        cells = [str(len(rows)), *(spread([row[n] for row in rows], digits.get(n, 1)) for n in names)]
         print("| " + " | ".join([*map(str, key), *cells]) + " |")
 
 

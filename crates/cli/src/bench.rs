@@ -1,5 +1,5 @@
-//! The benchmarks. `polab bench agents`: the learner's speed per encoder, window length and
-//! constraint; `polab bench replay`: the memory of a replay buffer; `polab bench ingest`
+//! The benchmarks. `polab bench agents`: the learner's speed per encoder, window length,
+//! attention blocks and constraint; `polab bench replay`: the memory of a replay buffer; `polab bench ingest`
 //! ([`ingest`]): the server's ingest and reads.
 //!
 //! `bench agents` takes two timings per cell: one `Sac::update` alone (a batch sampled from a replay buffer of real
@@ -64,6 +64,12 @@ pub struct AgentsArgs {
     /// Attention heads.
     #[arg(long, default_value_t = 2)]
     heads: usize,
+    /// Attention's stacked blocks to measure (0: the single layer); other encoders have none.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    blocks: Vec<usize>,
+    /// The width of the blocks' frame embedding.
+    #[arg(long, default_value_t = 16)]
+    block_width: usize,
     /// Batch size.
     #[arg(long, default_value_t = 256)]
     batch: usize,
@@ -217,8 +223,15 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
             polab_agents::threads()
         );
         println!(
-            "{:<10} {:>4} {:>13} {:>10} {:>10} {:>12} {:>12}",
-            "encoder", "L", "constrained", "updates/s", "act (us)", "steps/s", "parameters"
+            "{:<10} {:>4} {:>6} {:>13} {:>10} {:>10} {:>12} {:>12}",
+            "encoder",
+            "L",
+            "blocks",
+            "constrained",
+            "updates/s",
+            "act (us)",
+            "steps/s",
+            "parameters"
         );
     }
     let mut episode = Episode {
@@ -226,6 +239,11 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
         window: Window::new(1, obs),
     };
     for &kind in &args.encoders {
+        let blocks: &[usize] = if kind == EncoderKind::Attention {
+            &args.blocks
+        } else {
+            &[0]
+        };
         for &len in &args.lengths {
             // A replay buffer of real transitions (random policy) for these sizes.
             let mut replay = ReplayBuffer::new(len, obs, action, None);
@@ -239,7 +257,10 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                 polab_envs::Controller::act(&mut random, &episode.window, &mut act);
                 episode.step(&act, &mut replay)?;
             }
-            for &constrained in &args.constrained {
+            for (&blocks, &constrained) in blocks
+                .iter()
+                .flat_map(|b| args.constrained.iter().map(move |c| (b, c)))
+            {
                 let mut config = SacConfig {
                     batch_size: args.batch,
                     ..SacConfig::default()
@@ -247,6 +268,8 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                 config.encoder.kind = kind;
                 config.encoder.hidden = args.hidden;
                 config.encoder.heads = args.heads;
+                config.encoder.blocks = blocks;
+                config.encoder.block_width = args.block_width;
                 config.cost_limit = constrained.then_some(10.0);
                 let dims = Dims {
                     len,
@@ -268,6 +291,8 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                         "threads": polab_agents::threads(),
                         "encoder": name,
                         "L": len,
+                        "blocks": blocks,
+                        "block_width": args.block_width,
                         "constrained": constrained,
                         "hidden": args.hidden,
                         "heads": args.heads,
@@ -290,7 +315,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                     println!("{line}");
                 } else {
                     println!(
-                        "{name:<10} {len:>4} {:>13} {:>10.1} {:>10.0} {:>12} {total:>12}",
+                        "{name:<10} {len:>4} {blocks:>6} {:>13} {:>10.1} {:>10.0} {:>12} {total:>12}",
                         if constrained { "yes" } else { "no" },
                         cell.updates_per_s,
                         cell.act_us,

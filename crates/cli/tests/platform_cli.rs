@@ -727,7 +727,7 @@ steps = -5"#,
         ),
         (
             include_str!("../../../experiments/platform/pid-lagrangian.toml"),
-            6,
+            9,
             Some("PID"),
             3,
         ),
@@ -759,7 +759,7 @@ steps = -5"#,
             .await
             .expect("jobs")
             .iter()
-            .map(|j| j.params["variant"].clone())
+            .map(|j| j.params.get("variant").cloned().unwrap_or_default())
             .collect();
         let named = variants.iter().filter(|v| v.as_str() == variant).count();
         assert_eq!(named, of_variant, "{}: {variants:?}", spec.name);

@@ -248,7 +248,7 @@ fn sac_trains_end_to_end_on_the_partially_observable_half_cheetah_through_the_br
 }
 
 #[test]
-fn bench_agents_reports_a_row_per_encoder_length_and_constraint() {
+fn bench_agents_reports_a_row_per_encoder_length_blocks_and_constraint() {
     let out = polab(&[
         "bench",
         "agents",
@@ -256,6 +256,10 @@ fn bench_agents_reports_a_row_per_encoder_length_and_constraint() {
         "mlp,attention",
         "--lengths",
         "2,3",
+        "--blocks",
+        "0,1",
+        "--block-width",
+        "4",
         "--hidden",
         "8",
         "--batch",
@@ -270,13 +274,20 @@ fn bench_agents_reports_a_row_per_encoder_length_and_constraint() {
         .skip(2)
         .map(|l| l.split_whitespace().collect())
         .collect();
-    assert_eq!(rows.len(), 8, "{text}");
+    // The MLP has no blocks: 2 lengths x 2 constraints; attention 2 x 2 blocks x 2.
+    assert_eq!(rows.len(), 12, "{text}");
     for row in &rows {
-        let updates: f64 = row[3].parse().expect("updates/s");
-        let params: usize = row[6].parse().expect("parameters");
+        let updates: f64 = row[4].parse().expect("updates/s");
+        let params: usize = row[7].parse().expect("parameters");
         assert!(updates > 0.0 && params > 0, "{row:?}");
     }
+    let params = |i: usize| rows[i][7].parse::<usize>().expect("parameters");
     // The constrained row of a cell counts the cost critics too.
-    let params = |i: usize| rows[i][6].parse::<usize>().expect("parameters");
     assert!(params(1) > params(0));
+    // Attention at L = 2: the single layer, then a block.
+    assert_eq!(
+        (rows[4][0], rows[4][2], rows[6][2]),
+        ("attention", "0", "1")
+    );
+    assert!(params(6) > params(4), "{text}");
 }
