@@ -278,18 +278,18 @@ fn with_positions(
 /// The operations a stack of attention blocks is made of, fused or Burn's: the first for
 /// training and acting, the second the reference the first is tested against.
 #[derive(Clone, Copy)]
-pub(crate) struct BlockOps {
+struct BlockOps {
     dense: fn(&Linear, Tensor<2>, bool) -> Tensor<2>,
     attend: fn(Tensor<3>, usize) -> Tensor<3>,
 }
 
 impl BlockOps {
-    pub(crate) const FUSED: Self = Self {
+    const FUSED: Self = Self {
         dense: crate::fused::dense,
         attend: crate::fused::wide_attention,
     };
     #[cfg(test)]
-    pub(crate) const UNFUSED: Self = Self {
+    const UNFUSED: Self = Self {
         dense: crate::fused::unfused_dense,
         attend: crate::fused::unfused_wide_attention,
     };
@@ -374,7 +374,7 @@ impl AttentionBlocks {
         self.forward_with(BlockOps::FUSED, window)
     }
 
-    pub(crate) fn forward_with(&self, ops: BlockOps, window: Tensor<3>) -> Tensor<2> {
+    fn forward_with(&self, ops: BlockOps, window: Tensor<3>) -> Tensor<2> {
         let embedded = ops.per_frame(&self.embed, window.clone(), false);
         let mut x = with_positions(embedded, &self.position, &self.fixed_position);
         for block in &self.blocks {
@@ -500,5 +500,44 @@ impl Network {
             None => features,
         };
         self.head.forward(features)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fused::tests::assert_matches_burn;
+
+    #[test]
+    fn stacked_attention_blocks_match_burns_output_and_gradients() {
+        let device = Device::flex().autodiff();
+        device.seed(23);
+        for (blocks, [batch, len, dim, width], residual) in [
+            (1, [4, 1, 3, 4], false),
+            (2, [6, 7, 3, 5], true),
+            (4, [3, 16, 2, 8], false),
+            (2, [150, 4, 3, 6], false),
+        ] {
+            let config = EncoderConfig {
+                kind: EncoderKind::Attention,
+                heads: 2,
+                residual,
+                blocks,
+                block_width: width,
+                ..Default::default()
+            };
+            let stack = AttentionBlocks::new(&config, len, dim, &device);
+            let features = len * (width + if residual { dim } else { 0 });
+            // The embedding and the last normalisation, and per block two normalisations and
+            // four layers, two tensors each.
+            let parameters = 4 + 12 * blocks;
+            assert_matches_burn(
+                &stack,
+                |s, w| s.forward_with(BlockOps::FUSED, w),
+                |s, w| s.forward_with(BlockOps::UNFUSED, w),
+                [batch, len, dim, features],
+                parameters,
+            );
+        }
     }
 }

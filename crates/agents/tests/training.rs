@@ -438,7 +438,8 @@ fn invalid_settings_are_refused_before_training_naming_the_setting() {
             .expect("refused");
         assert!(error.to_string().contains(field), "{error}");
     }
-    let experience: [(fn(&mut TrainConfig), &str); 4] = [
+    type Tweak = fn(&mut TrainConfig);
+    let experience: [(Tweak, &str); 4] = [
         (
             |c| c.heuristic_episodes = 1.5,
             "heuristic_episodes must lie in [0, 1]",

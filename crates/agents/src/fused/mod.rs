@@ -467,7 +467,7 @@ fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use burn::module::{ModuleVisitor, Param};
     use burn::nn::GruConfig;
@@ -534,7 +534,7 @@ mod tests {
 
     /// The fused layer against Burn's on random windows of each size: output, every
     /// parameter's gradient and the window's gradient, within 1e-5.
-    fn assert_matches_burn<M: Module>(
+    pub(crate) fn assert_matches_burn<M: Module>(
         layer: &M,
         fused: fn(&M, Tensor<3>) -> Tensor<2>,
         plain: fn(&M, Tensor<3>) -> Tensor<2>,
@@ -609,40 +609,6 @@ mod tests {
             let case = format!("B={batch} L={len} C={heads} H={dim}");
             assert_close(&format!("{case} output"), &runs[0].0, &runs[1].0);
             assert_close(&format!("{case} gradient"), &runs[0].1, &runs[1].1);
-        }
-    }
-
-    #[test]
-    fn stacked_attention_blocks_match_burns_output_and_gradients() {
-        use crate::encoder::{AttentionBlocks, BlockOps, EncoderConfig, EncoderKind};
-        let device = Device::flex().autodiff();
-        device.seed(23);
-        for (blocks, [batch, len, dim, width], residual) in [
-            (1, [4, 1, 3, 4], false),
-            (2, [6, 7, 3, 5], true),
-            (4, [3, 16, 2, 8], false),
-            (2, [150, 4, 3, 6], false),
-        ] {
-            let config = EncoderConfig {
-                kind: EncoderKind::Attention,
-                heads: 2,
-                residual,
-                blocks,
-                block_width: width,
-                ..Default::default()
-            };
-            let stack = AttentionBlocks::new(&config, len, dim, &device);
-            let features = len * (width + if residual { dim } else { 0 });
-            // The embedding and the last normalisation, and per block two normalisations and
-            // four layers, two tensors each.
-            let parameters = 4 + 12 * blocks;
-            assert_matches_burn(
-                &stack,
-                |s, w| s.forward_with(BlockOps::FUSED, w),
-                |s, w| s.forward_with(BlockOps::UNFUSED, w),
-                [batch, len, dim, features],
-                parameters,
-            );
         }
     }
 
