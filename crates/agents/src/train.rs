@@ -173,6 +173,16 @@ impl TrainConfig {
             Actor::Agent
         }
     }
+
+    /// Who acts `step` of the training episode `episode`, which starts at `first_step`: its
+    /// actor, but the agent once pre-training ends within a pre-training episode.
+    fn step_actor(&self, episode: u64, first_step: u64, step: u64) -> Actor {
+        if first_step < self.pretrain_steps && step >= self.pretrain_steps {
+            Actor::Agent
+        } else {
+            self.episode_actor(episode, first_step)
+        }
+    }
 }
 
 /// A submitted run's configuration resolved: every default filled in, every setting and the
@@ -275,8 +285,9 @@ impl EpisodeTotals {
     }
 }
 
-/// Who acts a training episode. A pre-training episode's actor hands over to the agent at the
-/// end of pre-training; a heuristic episode after it is the heuristic's to its end.
+/// Who acts a training episode (and the steps of it: a pre-training episode's actor hands over to
+/// the agent at the end of pre-training; a heuristic episode after it is the heuristic's to its
+/// end).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Actor {
     Random,
@@ -320,9 +331,6 @@ pub struct Trainer {
     window: Window,
     /// The heuristic, when it acts; random pre-training draws from the run's generator.
     heuristic: Option<Box<dyn Controller>>,
-    /// Who acts the current episode, and its first step.
-    episode_actor: Actor,
-    episode_first_step: u64,
     progress: Progress,
     dir: Option<PathBuf>,
     stop: Arc<AtomicBool>,
@@ -397,8 +405,6 @@ impl Trainer {
             eval_env,
             sac,
             heuristic,
-            episode_actor: Actor::Random,
-            episode_first_step: 0,
             dir: dir.map(Path::to_path_buf),
             stop: Arc::new(AtomicBool::new(false)),
         })
@@ -486,44 +492,30 @@ impl Trainer {
         Ok(())
     }
 
-    /// Who acts `step` of the current episode: its actor, unless pre-training ended within
-    /// the episode it started.
-    fn actor_at(&self, step: u64) -> Actor {
-        let pretrain = self.config.pretrain_steps;
-        match self.episode_actor {
-            Actor::Random | Actor::Heuristic
-                if self.episode_first_step < pretrain && step >= pretrain =>
-            {
-                Actor::Agent
-            }
-            actor => actor,
-        }
+    /// The current episode's first step.
+    fn episode_first_step(&self) -> u64 {
+        let dim = self.env.action_space().dim();
+        self.progress.step - (self.progress.episode_actions.len() / dim) as u64
     }
 
-    /// Whether the current episode is kept as the heuristic's experience.
-    fn heuristic_episode(&self) -> bool {
-        self.episode_actor == Actor::Heuristic
-    }
-
-    /// Notes who acts the episode that starts now.
-    fn plan_episode(&mut self, first_step: u64) {
-        self.episode_first_step = first_step;
-        self.episode_actor = self.config.episode_actor(self.progress.episode, first_step);
+    /// Who acts the current episode: its first step's actor, whose experience it is.
+    fn episode_actor(&self) -> Actor {
+        self.config
+            .episode_actor(self.progress.episode, self.episode_first_step())
     }
 
     fn start_episode(&mut self) -> Result<(), TrainError> {
         let seed = derive_seed(self.config.seed, TRAIN_EPISODES, self.progress.episode);
-        self.plan_episode(self.progress.step);
-        let heuristic = self.heuristic_episode();
+        self.progress.episode_return = 0.0;
+        self.progress.episode_cost = 0.0;
+        self.progress.episode_actions.clear();
+        let heuristic = self.episode_actor() == Actor::Heuristic;
         let obs = self.env.reset(Some(seed))?;
         self.window.reset(obs);
         self.replay.start_episode(heuristic, obs);
         if let Some(heuristic) = &mut self.heuristic {
             heuristic.reset();
         }
-        self.progress.episode_return = 0.0;
-        self.progress.episode_cost = 0.0;
-        self.progress.episode_actions.clear();
         Ok(())
     }
 
@@ -535,14 +527,15 @@ impl Trainer {
         let dim = self.env.action_space().dim();
         let actions = std::mem::take(&mut self.progress.episode_actions);
         let first_step = self.progress.step - (actions.len() / dim) as u64;
-        self.plan_episode(first_step);
+        let episode = self.progress.episode;
         let mut scratch = vec![0.0; dim];
         if let Some(heuristic) = &mut self.heuristic {
             heuristic.reset();
         }
         for (k, action) in actions.chunks_exact(dim).enumerate() {
             // A heuristic may keep state within an episode: it sees the windows it saw then.
-            if self.actor_at(first_step + k as u64) == Actor::Heuristic
+            let at = first_step + k as u64;
+            if self.config.step_actor(episode, first_step, at) == Actor::Heuristic
                 && let Some(heuristic) = &mut self.heuristic
             {
                 heuristic.act(&self.window, &mut scratch);
@@ -578,7 +571,13 @@ impl Trainer {
                 return Ok(RunEnd::Stopped);
             }
             let pretraining = self.progress.step < self.config.pretrain_steps;
-            match (self.actor_at(self.progress.step), &mut self.heuristic) {
+            let (episode, first_step) = (self.progress.episode, self.episode_first_step());
+            let heuristic_episode =
+                self.config.episode_actor(episode, first_step) == Actor::Heuristic;
+            let actor = self
+                .config
+                .step_actor(episode, first_step, self.progress.step);
+            match (actor, &mut self.heuristic) {
                 (Actor::Heuristic, Some(heuristic)) => heuristic.act(&self.window, &mut action),
                 (Actor::Random, _) => action
                     .iter_mut()
@@ -589,12 +588,17 @@ impl Trainer {
                         .act(self.window.as_slice(), 1, true, &mut self.progress.rng);
                 }
             }
-            let heuristic = self.heuristic_episode();
             let step = self.env.step(&action)?;
             let (reward, cost, terminated, done) =
                 (step.reward, step.cost, step.terminated, step.done());
-            self.replay
-                .push(heuristic, &action, reward, cost, step.obs, terminated);
+            self.replay.push(
+                heuristic_episode,
+                &action,
+                reward,
+                cost,
+                step.obs,
+                terminated,
+            );
             self.window.push(step.obs);
             self.progress.episode_actions.extend_from_slice(&action);
             self.progress.step += 1;
@@ -625,7 +629,7 @@ impl Trainer {
                 self.progress.epoch_costs.push(record.cost);
                 // Acted wholly by the agent if it started past pre-training (the thesis's
                 // "after random exploration") and is not a heuristic episode.
-                if self.episode_actor == Actor::Agent {
+                if self.episode_actor() == Actor::Agent {
                     self.progress.after_pretraining.add(&record);
                 }
                 sink.emit(&Event::Episode(record))?;
