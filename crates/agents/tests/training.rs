@@ -345,23 +345,17 @@ fn cost_registry() -> Registry {
             )) as Box<dyn Env>)
         },
     ));
-    registry
-        .register(EnvSpec::new("Costly-v0", "always-costs", 2).max_episode_steps(30))
-        .expect("register");
-    registry
-        .register(
-            EnvSpec::new("Stillness-v0", "always-costs", 2)
-                .max_episode_steps(30)
-                .param("action_penalty", 1.0),
-        )
-        .expect("register");
-    registry
-        .register(
-            EnvSpec::new("Exploding-v0", "always-costs", 2)
-                .max_episode_steps(30)
-                .param("reward", 3e38),
-        )
-        .expect("register");
+    for (id, param) in [
+        ("Costly-v0", None),
+        ("Stillness-v0", Some(("action_penalty", 1.0))),
+        ("Exploding-v0", Some(("reward", 3e38))),
+    ] {
+        let mut spec = EnvSpec::new(id, "always-costs", 2).max_episode_steps(30);
+        if let Some((name, value)) = param {
+            spec = spec.param(name, value);
+        }
+        registry.register(spec).expect("register");
+    }
     registry
 }
 
