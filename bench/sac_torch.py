@@ -286,6 +286,12 @@ def random_batch(rows, length, obs, action, generator):
     }
 
 
+def synchronize(device: str) -> None:
+    """Waits for the device's queued work, so that a timing ends when the work does."""
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
 def ints(text):
     return [int(v) for v in text.split(",") if v]
 
@@ -310,12 +316,14 @@ def main():
     p.add_argument("--updates", type=int, default=20, help="timed updates per cell, after 3")
     p.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="torch device the networks and batches live on (cpu, cuda)")
     args = p.parse_args()
     if args.env_dims:
         args.obs, args.action = ints(args.env_dims)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    generator = torch.Generator().manual_seed(args.seed)
+    torch.set_default_device(args.device)
+    generator = torch.Generator(device=args.device).manual_seed(args.seed)
     for kind in args.encoders.split(","):
         for length in args.lengths:
             for constrained in args.constrained:
@@ -329,6 +337,7 @@ def main():
                     batch = batches[i % len(batches)]
                     started = time.perf_counter()
                     sac.update(batch)
+                    synchronize(args.device)
                     if i >= 3:
                         seconds.append(time.perf_counter() - started)
                 update = sum(seconds) / len(seconds)
@@ -337,6 +346,7 @@ def main():
                 started = time.perf_counter()
                 for _ in range(acts):
                     sac.act(window)
+                synchronize(args.device)
                 act = (time.perf_counter() - started) / acts
                 counts = sac.param_counts()
                 counts["total"] = sum(counts.values())
@@ -344,6 +354,7 @@ def main():
                     json.dumps(
                         {
                             "impl": "torch",
+                            "device": args.device,
                             "torch": torch.__version__,
                             "threads": torch.get_num_threads(),
                             "encoder": kind,

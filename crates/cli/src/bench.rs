@@ -16,6 +16,8 @@ use polab_agents::{Backend, Dims, EncoderKind, ReplayBuffer, Sac, SacConfig};
 use polab_envs::{Env, RandomController, Registry, Window, rollout};
 use rand::SeedableRng;
 
+use crate::train::BackendArg;
+
 mod ingest;
 mod results;
 
@@ -82,6 +84,9 @@ pub struct AgentsArgs {
     /// One JSON object per cell and line instead of the table.
     #[arg(long)]
     json: bool,
+    /// Compute backend.
+    #[arg(long, value_enum, default_value = "cpu")]
+    backend: BackendArg,
 }
 
 fn yes_no(s: &str) -> Result<bool, String> {
@@ -209,7 +214,9 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
     let env = registry.make(&spec.id)?;
     let (obs, action) = (env.observation_space().dim(), env.action_space().dim());
     let horizon = spec.max_episode_steps.unwrap_or(1000);
-    let device = Backend::Cpu.device().map_err(anyhow::Error::msg)?;
+    let device = Backend::from(args.backend)
+        .device()
+        .map_err(anyhow::Error::msg)?;
     if !args.json {
         println!(
             "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates and {} loop \
@@ -287,6 +294,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                 if args.json {
                     let line = serde_json::json!({
                         "impl": "polab",
+                        "backend": Backend::from(args.backend),
                         "env": spec.id,
                         "threads": polab_agents::threads(),
                         "encoder": name,

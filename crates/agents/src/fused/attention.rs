@@ -1,6 +1,11 @@
 //! Wide attention fused: per row and head, the scores, their softmax and the weighted values
-//! in one pass, the weights kept for the backward pass; pieces of rows on every core. Every
-//! loop runs along the window's queries, in vector lanes.
+//! in one pass over a block of weights that stays in cache; pieces of rows on every core.
+//! Every loop runs along the window's queries, in vector lanes.
+//!
+//! The weights are never kept whole: at long windows they are the bulk of the layer's memory
+//! (`B C L^2` floats), and writing them out, faulting their pages in and reading them back
+//! cost more than computing them twice. The forward keeps each query's softmax maximum and
+//! normaliser; the backward recomputes each block of weights from those, bit for bit.
 
 use pulp::{Simd, WithSimd};
 
@@ -8,7 +13,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp, vectorized};
+use super::simd::{dot, exp, flush_vanished, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -23,21 +28,16 @@ pub(super) fn attention_forward(
     let pieces = in_pieces(batch, batch * heads * len * len * dim, |start, rows| {
         let qkv = qkv.narrow(0, start, rows);
         let mut out = vec![0.0; rows * len * heads * dim];
-        // Without a tape, one block's weights at a time, in a buffer the kernel reuses.
-        let mut probs = vec![0.0; if keep { rows * heads } else { 1 } * len * len];
+        let mut stats = vec![0.0; if keep { 2 * rows * heads * len } else { 0 }];
         vectorized(AttentionRows {
             qkv: &values(&qkv),
             len,
             heads,
             dim,
             out: &mut out,
-            probs: &mut probs,
+            stats: keep.then_some(&mut stats[..]),
         });
-        let tape = keep.then(|| AttentionTape {
-            qkv,
-            probs: tensor(probs, [rows * heads * len, len]),
-            heads,
-        });
+        let tape = keep.then(|| AttentionTape { qkv, stats, heads });
         (tensor(out, [rows, len, heads * dim]), tape)
     });
     let (outs, tapes): (Vec<_>, Vec<_>) = pieces.into_iter().unzip();
@@ -56,7 +56,7 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
         let mut dqkv = vec![0.0; rows * len * width];
         vectorized(AttentionRowsBackward {
             qkv: &values(&tape.qkv),
-            probs: &values(&tape.probs),
+            stats: &tape.stats,
             dout: &values(&grad.narrow(0, start, rows)),
             len,
             heads: tape.heads,
@@ -73,8 +73,9 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
 pub(super) struct AttentionTape {
     /// `[rows, L, 3 C H]`.
     qkv: FlexTensor,
-    /// The attention weights, `[rows C L, L]`, each block of `L x L` transposed: key by query.
-    probs: FlexTensor,
+    /// Per row, head and query: the maximum score, then the reciprocal of the softmax's
+    /// normaliser; `[rows C, 2, L]`.
+    stats: Vec<f32>,
     heads: usize,
 }
 
@@ -99,57 +100,100 @@ fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, ro
     }
 }
 
-/// `acc += a x`, elementwise, in fused multiply-adds.
+/// `out = sum_r coefficients[r] rows[r]`, for rows as long as `out` laid one after another.
+/// A stripe of lanes at a time, its sums held in registers through all the rows: each output
+/// is stored once, where adding the rows one by one stored it once per row.
 #[inline(always)]
-fn add_scaled(acc: &mut [f32], a: f32, x: &[f32]) {
-    for (acc, x) in acc.iter_mut().zip(x) {
-        *acc = a.mul_add(*x, *acc);
+fn combine(out: &mut [f32], coefficients: &[f32], rows: &[f32]) {
+    let done = combine_stripes::<32>(out, coefficients, rows, 0);
+    let done = combine_stripes::<8>(out, coefficients, rows, done);
+    combine_stripes::<1>(out, coefficients, rows, done);
+}
+
+/// [`combine`] on the stripes of `S` lanes from `from` on; returns where they end.
+#[inline(always)]
+fn combine_stripes<const S: usize>(
+    out: &mut [f32],
+    coefficients: &[f32],
+    rows: &[f32],
+    from: usize,
+) -> usize {
+    let len = out.len();
+    let mut j = from;
+    while j + S <= len {
+        let mut sums = [0.0f32; S];
+        for (c, row) in coefficients.iter().zip(rows.chunks_exact(len)) {
+            let row: &[f32; S] = row[j..j + S].try_into().expect("S wide");
+            for (sum, x) in sums.iter_mut().zip(row) {
+                *sum = c.mul_add(*x, *sum);
+            }
+        }
+        out[j..j + S].copy_from_slice(&sums);
+        j += S;
+    }
+    j
+}
+
+/// One block's scores, key by query (`L x L`): `block[s] = scale k_s . q` for the queries
+/// gathered `[H, L]`, the keys `H` wide at the start of every `width` of `keys`; `scaled` is
+/// scratch, a key wide.
+#[inline(always)]
+fn scores(block: &mut [f32], keys: &[f32], width: usize, queries: &[f32], scaled: &mut [f32]) {
+    let dim = scaled.len();
+    let scale = 1.0 / (dim as f32).sqrt();
+    let len = queries.len() / dim;
+    for (s, column) in block.chunks_exact_mut(len).enumerate() {
+        for (c, k) in scaled.iter_mut().zip(&keys[s * width..][..dim]) {
+            *c = k * scale;
+        }
+        combine(column, scaled, queries);
     }
 }
 
 /// The forward of [`FusedOps::wide_attention`] for a piece of rows. Every block of weights is
-/// kept transposed, a column of queries per key, so that each pass runs along the queries: the
-/// softmax's maxima and sums are then elementwise across columns, with no sum across lanes.
-/// (Row by row, at heads 3 wide, merging lanes took more time than multiplying.)
+/// laid out transposed, a column of queries per key, so that each pass runs along the
+/// queries: the softmax's maxima and sums are then elementwise across columns, with no sum
+/// across lanes. (Row by row, at heads 3 wide, merging lanes took more time than multiplying.)
 struct AttentionRows<'a> {
     qkv: &'a [f32],
     len: usize,
     heads: usize,
     dim: usize,
     out: &'a mut [f32],
-    /// `[rows, C, L, L]`, key by query; or room for one block, reused by every block.
-    probs: &'a mut [f32],
+    /// Each block's softmax statistics, `[rows C, 2, L]`, when a tape is kept.
+    stats: Option<&'a mut [f32]>,
 }
 
 impl WithSimd for AttentionRows<'_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _: S) {
+    fn with_simd<S: Simd>(mut self, _: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
-        let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
-        let (mut queries, mut outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
+        let width = 3 * heads * dim;
+        let [mut queries, mut values, mut outs] = [(); 3].map(|_| vec![0.0; dim * len]);
+        let (mut probs, mut scaled) = (vec![0.0; len * len], vec![0.0; dim]);
         let (mut max, mut total) = (vec![0.0; len], vec![0.0; len]);
-        let kept = self.probs.len();
         for block in 0..self.out.len() / (len * dim) {
             let (b, c) = (block / heads, block % heads);
-            let probs = &mut self.probs[block * len * len % kept..][..len * len];
             let qkv = &self.qkv[b * len * width..][..len * width];
             gather(qkv, width, c * dim, len, dim, &mut queries);
-            for (s, column) in probs.chunks_exact_mut(len).enumerate() {
-                column.fill(0.0);
-                let key = &qkv[s * width + (heads + c) * dim..][..dim];
-                for (k, query) in key.iter().zip(queries.chunks_exact(len)) {
-                    add_scaled(column, k * scale, query);
-                }
+            scores(
+                &mut probs,
+                &qkv[(heads + c) * dim..],
+                width,
+                &queries,
+                &mut scaled,
+            );
+            softmax_columns(&mut probs, &mut max, &mut total);
+            if let Some(stats) = &mut self.stats {
+                let (kept_max, kept_total) = stats[block * 2 * len..][..2 * len].split_at_mut(len);
+                kept_max.copy_from_slice(&max);
+                kept_total.copy_from_slice(&total);
             }
-            softmax_columns(probs, &mut max, &mut total);
-            outs.fill(0.0);
-            for (s, column) in probs.chunks_exact(len).enumerate() {
-                let value = &qkv[s * width + (2 * heads + c) * dim..][..dim];
-                for (v, out) in value.iter().zip(outs.chunks_exact_mut(len)) {
-                    add_scaled(out, *v, column);
-                }
+            gather(qkv, width, (2 * heads + c) * dim, len, dim, &mut values);
+            for (out, value) in outs.chunks_exact_mut(len).zip(values.chunks_exact(len)) {
+                combine(out, value, &probs);
             }
             let out = &mut self.out[b * len * heads * dim..][..len * heads * dim];
             scatter(&outs, heads * dim, c * dim, len, dim, out);
@@ -162,7 +206,7 @@ impl WithSimd for AttentionRows<'_> {
 /// rule of each product. Like the forward, it runs along the queries.
 struct AttentionRowsBackward<'a> {
     qkv: &'a [f32],
-    probs: &'a [f32],
+    stats: &'a [f32],
     dout: &'a [f32],
     len: usize,
     heads: usize,
@@ -177,44 +221,59 @@ impl WithSimd for AttentionRowsBackward<'_> {
     fn with_simd<S: Simd>(self, _: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
-        let (mut queries, mut d_outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
-        let mut d_queries = vec![0.0; dim * len];
-        let (mut d_probs, mut mean, mut d_scores) =
-            (vec![0.0; len * len], vec![0.0; len], vec![0.0; len]);
-        for (block, probs) in self.probs.chunks_exact(len * len).enumerate() {
+        let [mut queries, mut keys, mut d_outs, mut d_queries] =
+            [(); 4].map(|_| vec![0.0; dim * len]);
+        let (mut probs, mut d_scores) = (vec![0.0; len * len], vec![0.0; len * len]);
+        let (mut mean, mut scaled) = (vec![0.0; len], vec![0.0; dim]);
+        for (block, stats) in self.stats.chunks_exact(2 * len).enumerate() {
             let (b, c) = (block / heads, block % heads);
             let qkv = &self.qkv[b * len * width..][..len * width];
             let dout = &self.dout[b * len * heads * dim..][..len * heads * dim];
             let dqkv = &mut self.dqkv[b * len * width..][..len * width];
             gather(qkv, width, c * dim, len, dim, &mut queries);
+            gather(qkv, width, (heads + c) * dim, len, dim, &mut keys);
             gather(dout, heads * dim, c * dim, len, dim, &mut d_outs);
+            // The forward's weights again, by the same operations in the same order.
+            scores(
+                &mut probs,
+                &qkv[(heads + c) * dim..],
+                width,
+                &queries,
+                &mut scaled,
+            );
+            let (max, total) = stats.split_at(len);
+            for column in probs.chunks_exact_mut(len) {
+                for ((x, m), t) in column.iter_mut().zip(max).zip(total) {
+                    *x = flush_vanished(exp(*x - m) * t);
+                }
+            }
+            // dP, dV, and P . dP per query.
             mean.fill(0.0);
-            let columns = probs.chunks_exact(len).zip(d_probs.chunks_exact_mut(len));
+            let columns = probs.chunks_exact(len).zip(d_scores.chunks_exact_mut(len));
             for (s, (column, d_column)) in columns.enumerate() {
                 let value = &qkv[s * width + (2 * heads + c) * dim..][..dim];
+                combine(d_column, value, &d_outs);
                 let d_value = &mut dqkv[s * width + (2 * heads + c) * dim..][..dim];
-                d_column.fill(0.0);
-                for ((v, dv), d_out) in value.iter().zip(d_value).zip(d_outs.chunks_exact(len)) {
-                    add_scaled(d_column, *v, d_out);
+                for (dv, d_out) in d_value.iter_mut().zip(d_outs.chunks_exact(len)) {
                     *dv = dot(column, d_out);
                 }
                 for ((m, p), d) in mean.iter_mut().zip(column).zip(&*d_column) {
                     *m += p * d;
                 }
             }
-            d_queries.fill(0.0);
-            let columns = probs.chunks_exact(len).zip(d_probs.chunks_exact(len));
+            // dS in place of dP, then dK and dQ.
+            let columns = probs.chunks_exact(len).zip(d_scores.chunks_exact_mut(len));
             for (s, (column, d_column)) in columns.enumerate() {
-                for (((ds, p), d), m) in d_scores.iter_mut().zip(column).zip(d_column).zip(&mean) {
-                    *ds = p * (d - m) * scale;
+                for ((ds, p), m) in d_column.iter_mut().zip(column).zip(&mean) {
+                    *ds = p * (*ds - m) * scale;
                 }
-                let key = &qkv[s * width + (heads + c) * dim..][..dim];
                 let d_key = &mut dqkv[s * width + (heads + c) * dim..][..dim];
-                let per_unit = key.iter().zip(d_key).zip(queries.chunks_exact(len));
-                for (((k, dk), query), d_query) in per_unit.zip(d_queries.chunks_exact_mut(len)) {
-                    add_scaled(d_query, *k, &d_scores);
-                    *dk = dot(&d_scores, query);
+                for (dk, query) in d_key.iter_mut().zip(queries.chunks_exact(len)) {
+                    *dk = dot(d_column, query);
                 }
+            }
+            for (d_query, key) in d_queries.chunks_exact_mut(len).zip(keys.chunks_exact(len)) {
+                combine(d_query, key, &d_scores);
             }
             scatter(&d_queries, width, c * dim, len, dim, dqkv);
         }
@@ -222,7 +281,8 @@ impl WithSimd for AttentionRowsBackward<'_> {
 }
 
 /// The softmax of every row of a block kept transposed (`[L keys, L queries]`), in place,
-/// through [`exp`]; `max` and `total` are scratch, a query wide.
+/// through [`exp`]; leaves each query's maximum score in `max` and the reciprocal of its sum of
+/// exponentials in `total`.
 #[inline(always)]
 fn softmax_columns(block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
     let len = max.len();
@@ -245,9 +305,10 @@ fn softmax_columns(block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
     for t in total.iter_mut() {
         *t = 1.0 / *t;
     }
+    // Weights that have vanished are zero, so that neither pass multiplies subnormals.
     for column in block.chunks_exact_mut(len) {
         for (x, t) in column.iter_mut().zip(&*total) {
-            *x *= t;
+            *x = flush_vanished(*x * t);
         }
     }
 }

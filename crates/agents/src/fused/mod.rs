@@ -664,6 +664,67 @@ pub(crate) mod tests {
         assert_close("input", &fused, &plain);
     }
 
+    /// No value is subnormal (the CPU computes with those a hundred times slower); some are
+    /// zero, so the case did have gradients that vanished.
+    fn assert_vanished_are_zero(what: &str, values: &[f32]) {
+        let subnormal = values.iter().filter(|v| v.is_subnormal()).count();
+        assert_eq!(subnormal, 0, "{what}: subnormal values");
+        assert!(values.contains(&0.0), "{what}: nothing vanished");
+    }
+
+    #[test]
+    fn gradients_that_vanish_over_long_windows_are_zero_and_match_burns() {
+        // Through 300 steps of a small recurrent layer, the gradient of the window's first
+        // frames shrinks past f32's normal range; attention's weights do where one score
+        // leads by far.
+        let device = Device::flex().autodiff();
+        device.seed(29);
+        let normal = Distribution::Normal(0.0, 1.0);
+        let [batch, len, dim, hidden] = [2, 300, 3, 4];
+        let window = Tensor::<3>::random([batch, len, dim], normal, &device).require_grad();
+        let readout = Tensor::<2>::random([batch, hidden], normal, &device);
+        let gru = GruConfig::new(dim, hidden, true).init(&device);
+        let lstm = LstmConfig::new(dim, hidden, true).init(&device);
+        let recurrent = [
+            (
+                "GRU",
+                outputs_and_gradients(&gru, &window, &readout, |w| gru_last(&gru, w)),
+            ),
+            (
+                "LSTM",
+                outputs_and_gradients(&lstm, &window, &readout, |w| lstm_last(&lstm, w)),
+            ),
+        ];
+        for (what, (_, _, d_window)) in &recurrent {
+            assert_vanished_are_zero(&format!("{what} window gradient"), d_window);
+        }
+        let size = [batch, len, dim, hidden];
+        assert_matches_burn(&gru, gru_last, unfused_gru_last, size, 12);
+        assert_matches_burn(&lstm, lstm_last, unfused_lstm_last, size, 16);
+
+        // Every query leans to the first key so far that the others' weights vanish.
+        let (len, heads, dim) = (64, 2, 3);
+        let width = 3 * heads * dim;
+        let qkv: Vec<f32> = (0..batch * len * width)
+            .map(|i| match (i / width % len, i % width / (heads * dim)) {
+                (_, 0) => 1.0,
+                (0, 1) => 60.0,
+                (s, _) => ((s * 7 + i) % 11) as f32 * 0.1 - 0.5,
+            })
+            .collect();
+        let qkv = TensorData::new(qkv, [batch, len, width]);
+        let qkv = Tensor::<3>::from_data(qkv, &device).require_grad();
+        let readout = Tensor::<3>::random([batch, len, heads * dim], normal, &device);
+        let [fused, plain] = [wide_attention, unfused_wide_attention].map(|attend| {
+            let grads = (attend(qkv.clone(), heads) * readout.clone())
+                .sum()
+                .backward();
+            values_of(qkv.grad(&grads).expect("qkv is tracked"))
+        });
+        assert_vanished_are_zero("attention's gradient", &fused);
+        assert_close("attention's gradient", &fused, &plain);
+    }
+
     #[test]
     fn the_fused_gru_runs_without_autodiff_too() {
         let device = Device::flex();

@@ -13,7 +13,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 use burn::prelude::Shape;
 
-use super::simd::{Lanes, map_lanes, part, sigmoid, tanh, vectorized};
+use super::simd::{Lanes, flush_vanished, map_lanes, part, sigmoid, tanh, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
@@ -158,7 +158,7 @@ impl Lanes<6, 7> for GruStepBackward {
         let dc = g * (1.0 - z) * (1.0 - c * c);
         let dr = dc * hidden_n * r * (1.0 - r);
         let dz = g * (h - c) * z * (1.0 - z);
-        [dr, dz, dc, dr, dz, dc * r, g * z]
+        [dr, dz, dc, dr, dz, dc * r, g * z].map(flush_vanished)
     }
 }
 
@@ -219,7 +219,7 @@ impl Lanes<8, 5> for LstmStepBackward {
         let da_f = dct * c * f * (1.0 - f);
         let da_o = dh * tc * o * (1.0 - o);
         let da_g = dct * i * (1.0 - g * g);
-        [da_i, da_f, da_o, da_g, dct * f]
+        [da_i, da_f, da_o, da_g, dct * f].map(flush_vanished)
     }
 }
 

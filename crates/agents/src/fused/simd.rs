@@ -53,6 +53,19 @@ pub fn tanh(x: f32) -> f32 {
     1.0 - 2.0 / (exp(2.0 * x) + 1.0)
 }
 
+/// Below this a gradient has vanished: added to any gradient of normal size it changes
+/// nothing (an f32 keeps 24 bits), and left in, the products of such values fall below
+/// `f32::MIN_POSITIVE`, where the CPU computes each multiply-add in microcode, some hundred
+/// times slower. Long windows meet them: backpropagation through a few hundred steps shrinks
+/// a recurrent layer's gradient that far.
+const VANISHED: f32 = 1e-30;
+
+/// `x`, or zero where `|x|` is below [`VANISHED`]; branch-free, so loops over it vectorise.
+#[inline(always)]
+pub fn flush_vanished(x: f32) -> f32 {
+    if x.abs() < VANISHED { 0.0 } else { x }
+}
+
 /// An elementwise function of `I` inputs and `O` outputs, for [`map_lanes`]. A trait rather
 /// than a closure so that the call is always inlined: a large closure is left out of line,
 /// compiled without the SIMD instruction set of the kernel that calls it.
@@ -156,6 +169,12 @@ mod tests {
             "saturates above"
         );
         assert!(sigmoid(-200.0) < 1e-37 && sigmoid(200.0) == 1.0);
+        for tiny in [1e-31, -1e-36, f32::MIN_POSITIVE / 4.0] {
+            assert_eq!(flush_vanished(tiny), 0.0, "{tiny} has vanished");
+        }
+        for kept in [1e-29, -3e-12, 0.5, f32::MAX] {
+            assert_eq!(flush_vanished(kept), kept, "{kept} is kept");
+        }
         assert_eq!((tanh(-50.0), tanh(50.0)), (-1.0, 1.0));
     }
 }
