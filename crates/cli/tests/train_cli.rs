@@ -291,3 +291,12 @@ fn bench_agents_reports_a_row_per_encoder_length_blocks_and_constraint() {
     );
     assert!(params(6) > params(4), "{text}");
 }
+
+#[test]
+fn bench_agents_on_a_gpu_without_the_gpu_build_says_how_to_get_one() {
+    // The tests build polab without the `wgpu` feature.
+    let out = polab(&["bench", "agents", "--backend", "gpu", "--json"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--features wgpu"), "{}", stderr(&out));
+    assert!(out.stdout.is_empty(), "no cell was measured");
+}
