@@ -359,8 +359,10 @@ async fn a_store_that_fails_mid_run_costs_the_uploads_not_the_training() {
     let experiment = submit_tiny(&s).await;
     let mut w = worker(&s.url(), &token, &dir.path().join("work"), "w", true);
     first_epoch(&s.anonymous, experiment).await;
-    // The store's directory becomes a file: every write to it fails from now on.
-    std::fs::remove_dir_all(&store).expect("removed");
+    // The store's directory becomes a file: every write to it fails from now on. Moved
+    // aside in one step, not removed: an upload in flight can add a file while a removal
+    // walks the directory, and the removal then fails.
+    std::fs::rename(&store, dir.path().join("moved")).expect("moved aside");
     std::fs::write(&store, "not a directory").expect("a file in its place");
     assert!(wait_exit(&mut w, Duration::from_secs(120)).success());
     let runs = executions(&s.anonymous, experiment).await;
