@@ -96,10 +96,13 @@ pub(crate) type Buffers = (ReplayBuffer, Option<ReplayBuffer>);
 
 /// `sac` restored to the learner, and the replay buffers and progress, of the run checkpointed
 /// in `dir`. `sac` must be built for the checkpoint's configuration: every weight, optimizer
-/// state and dual is overwritten, so its seed does not matter.
+/// state and dual is overwritten, so its seed does not matter. With `demos` (the
+/// configuration keeps the heuristic's experience apart) its buffer must be there too: a run
+/// resumed without it would sample every batch from one buffer.
 pub(crate) fn load<P: DeserializeOwned>(
     dir: &Path,
     sac: Sac,
+    demos: bool,
 ) -> Result<(Sac, Buffers, P), CheckpointError> {
     let root = current(dir);
     let read = |name: &str| {
@@ -112,11 +115,7 @@ pub(crate) fn load<P: DeserializeOwned>(
         postcard::from_bytes(&read(name)?).map_err(|e| format("decoding", &root.join(name), e))
     };
     let main = buffer(REPLAY)?;
-    let demos = root
-        .join(DEMOS)
-        .exists()
-        .then(|| buffer(DEMOS))
-        .transpose()?;
+    let demos = demos.then(|| buffer(DEMOS)).transpose()?;
     let sac = load_learner(sac, &root)?;
     Ok((sac, (main, demos), progress))
 }

@@ -414,7 +414,8 @@ impl Trainer {
     pub fn resume(dir: &Path, registry: &Registry, device: &Device) -> Result<Self, TrainError> {
         let config = checkpoint::read_config(dir)?;
         let mut trainer = Self::new(config, registry, device, Some(dir))?;
-        let (sac, (main, demos), progress) = checkpoint::load(dir, trainer.sac)?;
+        let keeps_demos = trainer.replay.demos.is_some();
+        let (sac, (main, demos), progress) = checkpoint::load(dir, trainer.sac, keeps_demos)?;
         trainer.sac = sac;
         trainer.replay = trainer.replay.with_contents(main, demos);
         trainer.progress = progress;

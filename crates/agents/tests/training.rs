@@ -535,3 +535,28 @@ fn heuristic_episodes_after_pre_training_are_left_out_of_the_agents_training_ret
         "{train_return} vs {mean}"
     );
 }
+
+#[test]
+fn a_checkpoint_that_lost_the_heuristics_buffer_is_refused_by_name() {
+    let registry = Registry::standard();
+    let device = Backend::Cpu.device().expect("cpu");
+    let mut config = tiny("POCanon16-v0", EncoderKind::Mlp);
+    config.steps = 160;
+    config.pretrain_policy = PretrainPolicy::Mixed;
+    config.demo_share = Some(0.25);
+    let dir = std::env::temp_dir().join(format!("polab-demos-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let mut trainer = Trainer::new(config, &registry, &device, Some(&dir)).expect("trainer");
+    trainer.run(&mut VecSink::default()).expect("run");
+    drop(trainer);
+    let demos = dir.join("checkpoint").join("demos.bin");
+    std::fs::remove_file(&demos).expect("the checkpoint kept the heuristic's buffer");
+    // Resuming from one buffer would sample every batch from it: a different run.
+    let error = Trainer::resume(&dir, &registry, &device)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(error.contains("demos.bin"), "{error}");
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
