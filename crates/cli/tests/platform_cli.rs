@@ -740,6 +740,12 @@ steps = -5"#,
             3,
         ),
         (
+            include_str!("../../../experiments/platform/pid-lagrangian-halfcheetah-100k.toml"),
+            2,
+            Some("PID"),
+            1,
+        ),
+        (
             include_str!("../../../experiments/platform/mixed-pretraining.toml"),
             16,
             Some("demonstrations"),

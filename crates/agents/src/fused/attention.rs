@@ -168,7 +168,7 @@ impl WithSimd for AttentionRows<'_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(mut self, _: S) {
+    fn with_simd<S: Simd>(mut self, simd: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let width = 3 * heads * dim;
         let [mut queries, mut values, mut outs] = [(); 3].map(|_| vec![0.0; dim * len]);
@@ -185,7 +185,7 @@ impl WithSimd for AttentionRows<'_> {
                 &queries,
                 &mut scaled,
             );
-            softmax_columns(&mut probs, &mut max, &mut total);
+            softmax_columns(simd, &mut probs, &mut max, &mut total);
             if let Some(stats) = &mut self.stats {
                 let (kept_max, kept_total) = stats[block * 2 * len..][..2 * len].split_at_mut(len);
                 kept_max.copy_from_slice(&max);
@@ -258,7 +258,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
                     *dv = dot(column, d_out);
                 }
                 for ((m, p), d) in mean.iter_mut().zip(column).zip(&*d_column) {
-                    *m += p * d;
+                    *m = p.mul_add(*d, *m);
                 }
             }
             // dS in place of dP, then dK and dQ.
@@ -284,12 +284,18 @@ impl WithSimd for AttentionRowsBackward<'_> {
 /// through [`exp`]; leaves each query's maximum score in `max` and the reciprocal of its sum of
 /// exponentials in `total`.
 #[inline(always)]
-fn softmax_columns(block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
+fn softmax_columns<S: Simd>(simd: S, block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
     let len = max.len();
     max.fill(f32::NEG_INFINITY);
     for column in block.chunks_exact(len) {
-        // A plain comparison rather than `f32::max`, whose NaN handling kept the lanes scalar.
-        for (m, x) in max.iter_mut().zip(column) {
+        // The vector instruction spelled out: `f32::max`'s NaN handling kept the lanes scalar,
+        // and a plain comparison compiled to a store masked by it, many cycles on AMD's cores.
+        let (max_lanes, max_tail) = S::as_mut_simd_f32s(max);
+        let (column_lanes, column_tail) = S::as_simd_f32s(column);
+        for (m, x) in max_lanes.iter_mut().zip(column_lanes) {
+            *m = simd.max_f32s(*m, *x);
+        }
+        for (m, x) in max_tail.iter_mut().zip(column_tail) {
             if *x > *m {
                 *m = *x;
             }

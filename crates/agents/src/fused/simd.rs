@@ -107,34 +107,36 @@ pub(super) fn map_lanes<F: Lanes<I, O>, const I: usize, const O: usize>(
     }
 }
 
-/// `a . b`, eight partial sums at a time (a float sum in one accumulator cannot vectorise).
+/// `a . b` in 32 partial sums, four vectors of them: in a single vector of sums each step
+/// waited on the last one's addition, and long dots ran at a quarter of the multipliers' rate.
+/// The four are added lane by lane before the lanes are merged one by one.
 #[inline(always)]
 pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    fold_lanes(a, b, 0.0, |acc, x, y| acc + x * y, |a, b| a + b)
-}
-
-/// Folds `step` over pairs of `a` and `b` in eight independent lanes, then the lanes with
-/// `merge`.
-#[inline(always)]
-pub(super) fn fold_lanes(
-    a: &[f32],
-    b: &[f32],
-    init: f32,
-    step: impl Fn(f32, f32, f32) -> f32,
-    merge: impl Fn(f32, f32) -> f32,
-) -> f32 {
-    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
-    let mut tail = init;
+    let (a32, b32) = (a.chunks_exact(32), b.chunks_exact(32));
+    let (a8, b8) = (
+        a32.remainder().chunks_exact(8),
+        b32.remainder().chunks_exact(8),
+    );
+    let mut tail = 0.0;
     for (x, y) in a8.remainder().iter().zip(b8.remainder()) {
-        tail = step(tail, *x, *y);
+        tail = x.mul_add(*y, tail);
     }
-    let mut lanes = [init; 8];
+    let mut lanes = [0.0f32; 8];
     for (x, y) in a8.zip(b8) {
         for l in 0..8 {
-            lanes[l] = step(lanes[l], x[l], y[l]);
+            lanes[l] = x[l].mul_add(y[l], lanes[l]);
         }
     }
-    lanes.into_iter().fold(tail, merge)
+    let mut wide = [0.0f32; 32];
+    for (x, y) in a32.zip(b32) {
+        for l in 0..32 {
+            wide[l] = x[l].mul_add(y[l], wide[l]);
+        }
+    }
+    for l in 0..8 {
+        lanes[l] += (wide[l] + wide[l + 8]) + (wide[l + 16] + wide[l + 24]);
+    }
+    lanes.into_iter().fold(tail, |a, b| a + b)
 }
 
 /// Part `k` of a row of gates `n` wide.
