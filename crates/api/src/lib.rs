@@ -676,7 +676,7 @@ pub struct Vocabulary {
     /// The keys executions sort by.
     pub sort_keys: &'static [&'static str],
     /// Every metric polab's runner records.
-    pub metrics: [metrics::Metric; metrics::ALL.len()],
+    pub metrics: &'static [metrics::Metric],
     /// The metrics an execution's overview shows first, of those it has.
     pub overview: [&'static str; 6],
 }
@@ -687,7 +687,7 @@ impl Vocabulary {
         job_states: JobState::ALL,
         execution_states: ExecutionState::ALL,
         sort_keys: SORT_KEYS,
-        metrics: metrics::ALL,
+        metrics: &metrics::ALL,
         overview: metrics::OVERVIEW,
     };
 }

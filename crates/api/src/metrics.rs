@@ -78,6 +78,10 @@ pub const FINAL_CUMULATIVE_RETURN: &str = "final/cumulative/return";
 pub const FINAL_CUMULATIVE_COST: &str = "final/cumulative/cost";
 /// The run's wall time in seconds.
 pub const FINAL_WALL_TIME: &str = "final/wall_time";
+/// Trainable parameters of the actor (the thesis's figure 7.12 counts one network).
+pub const PARAMETERS_ACTOR: &str = "parameters/actor";
+/// Trainable parameters of both Q networks together.
+pub const PARAMETERS_CRITICS: &str = "parameters/critics";
 
 /// A metric of [`ALL`], described for people and for the page.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
@@ -108,7 +112,7 @@ const fn cost(name: &'static str, description: &'static str) -> Metric {
 }
 
 /// Every metric polab's runner records, in the order a person reads them.
-pub const ALL: [Metric; 32] = [
+pub const ALL: [Metric; 34] = [
     metric(TEST_RETURN, "mean return of the epoch's test episodes"),
     metric(TEST_RETURN_STD, "std of the epoch's test returns"),
     cost(TEST_COST, "mean cost of the epoch's test episodes"),
@@ -150,6 +154,8 @@ pub const ALL: [Metric; 32] = [
     metric(FINAL_CUMULATIVE_RETURN, "R at the end of training"),
     metric(FINAL_CUMULATIVE_COST, "Z at the end of training"),
     metric(FINAL_WALL_TIME, "the run's wall time in seconds"),
+    metric(PARAMETERS_ACTOR, "the actor's trainable parameters"),
+    metric(PARAMETERS_CRITICS, "both Q networks' trainable parameters"),
 ];
 
 /// Whether `name` is an episode's cost, comparable with the cost limit d. Metrics that

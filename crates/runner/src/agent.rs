@@ -112,7 +112,18 @@ impl Metrics {
                 self.events
                     .push(serde_json::to_value(event).unwrap_or_default());
             }
-            Event::Started { .. } | Event::Checkpoint { .. } => {
+            Event::Started { step, params, .. } => {
+                // The networks' sizes as points too, so that summary tables have them (one
+                // point each, replaced when a resumed run starts again).
+                let mut p = |name: &str, value: usize| {
+                    self.point(name, 0, *step, wall_time, value as f64);
+                };
+                p(metrics::PARAMETERS_ACTOR, params.actor);
+                p(metrics::PARAMETERS_CRITICS, params.critics);
+                self.events
+                    .push(serde_json::to_value(event).unwrap_or_default());
+            }
+            Event::Checkpoint { .. } => {
                 self.events
                     .push(serde_json::to_value(event).unwrap_or_default());
             }
@@ -505,5 +516,35 @@ mod tests {
             metrics.events.is_empty(),
             "episodes and epochs travel as points only"
         );
+    }
+
+    #[test]
+    fn a_start_gives_the_networks_sizes_as_points_and_is_kept_as_an_event() {
+        let mut metrics = Metrics::default();
+        let params = polab_agents::ParamCounts {
+            actor: 1200,
+            critics: 3400,
+            cost_critics: 0,
+        };
+        let started = Event::Started {
+            name: "run".into(),
+            step: 500,
+            params,
+        };
+        metrics.add(&started, 2.0);
+        let points: Vec<(&str, i64, f64)> = metrics
+            .points
+            .iter()
+            .map(|p| (p.name.as_str(), p.step, p.value))
+            .collect();
+        assert_eq!(
+            points,
+            [
+                ("parameters/actor", 500, 1200.0),
+                ("parameters/critics", 500, 3400.0)
+            ]
+        );
+        assert_eq!(metrics.events.len(), 1);
+        assert_eq!(metrics.events[0]["params"]["critics"], 3400);
     }
 }

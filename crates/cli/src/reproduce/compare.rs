@@ -267,6 +267,12 @@ pub struct Claim {
     /// Groups along which the metric falls.
     #[serde(default)]
     pub decreasing: Vec<Selector>,
+    /// Groups whose metric is the first's, within `tolerance`.
+    #[serde(default)]
+    pub alike: Vec<Selector>,
+    /// How far, as a fraction of the first group's mean, `alike` groups may lie from it.
+    #[serde(default)]
+    pub tolerance: f64,
     /// Groups whose metric lies below `below` or above `above`.
     #[serde(default)]
     pub groups: Vec<Selector>,
@@ -322,6 +328,23 @@ fn below(a: (f64, f64), b: (f64, f64)) -> Verdict {
     }
 }
 
+/// How `b` lying within `tolerance` of `a` comes out: the distance of the means against the
+/// tolerance, beyond or within twice the difference's standard error.
+fn alike(a: (f64, f64), b: (f64, f64), tolerance: f64) -> Verdict {
+    let ((ma, sa), (mb, sb)) = (a, b);
+    let excess = (mb - ma).abs() - tolerance * ma.abs();
+    let margin = 2.0 * sa.hypot(sb);
+    if excess + margin <= 0.0 {
+        Verdict::Holds
+    } else if excess > margin {
+        Verdict::Fails
+    } else if excess <= 0.0 {
+        Verdict::Leans
+    } else {
+        Verdict::Unclear
+    }
+}
+
 /// The weakest of some verdicts.
 fn weakest(verdicts: impl IntoIterator<Item = Verdict>) -> Verdict {
     let rank = |v: &Verdict| match v {
@@ -349,11 +372,19 @@ pub struct Decided {
 impl Claim {
     /// The verdict of polab's `groups` on this claim.
     pub fn decide(&self, groups: &[Measured]) -> Decided {
-        let (chain, rising) = match (&self.increasing[..], &self.decreasing[..]) {
-            (up, []) if !up.is_empty() => (up, true),
-            ([], down) if !down.is_empty() => (down, false),
-            ([], []) => (&self.groups[..], true),
-            _ => return no_data("a claim is increasing or decreasing, not both"),
+        let mut named = [
+            &self.increasing,
+            &self.decreasing,
+            &self.alike,
+            &self.groups,
+        ]
+        .into_iter()
+        .filter(|c| !c.is_empty());
+        let (Some(chain), None) = (named.next(), named.next()) else {
+            return no_data(
+                "a claim names its groups in one of `increasing`, `decreasing`, `alike` and \
+                 `groups`",
+            );
         };
         let mut evidence = Vec::new();
         for selector in chain {
@@ -367,7 +398,7 @@ impl Claim {
             evidence.push((group.label.clone(), *stat));
         }
         let at = |s: &Stat| (s.mean, s.sem());
-        let verdict = if self.increasing.is_empty() && self.decreasing.is_empty() {
+        let verdict = if !self.groups.is_empty() {
             match (self.below, self.above) {
                 (Some(bound), None) => {
                     weakest(evidence.iter().map(|(_, s)| below(at(s), (bound, 0.0))))
@@ -378,8 +409,16 @@ impl Claim {
                 _ => return no_data("a claim on `groups` needs one of `below` and `above`"),
             }
         } else if chain.len() < 2 {
-            return no_data("an ordering needs two groups at least");
+            return no_data("a comparison needs two groups at least");
+        } else if !self.alike.is_empty() {
+            let first = at(&evidence[0].1);
+            weakest(
+                evidence[1..]
+                    .iter()
+                    .map(|(_, s)| alike(first, at(s), self.tolerance)),
+            )
         } else {
+            let rising = !self.increasing.is_empty();
             weakest(evidence.windows(2).map(|w| {
                 let (a, b) = (at(&w[0].1), at(&w[1].1));
                 if rising { below(a, b) } else { below(b, a) }
@@ -685,6 +724,42 @@ mod tests {
         rises.increasing.reverse();
         assert_eq!(rises.decide(&wide).verdict, Verdict::Unclear);
         assert_eq!(rises.decide(&close).verdict, Verdict::Fails);
+    }
+
+    #[test]
+    fn groups_are_alike_where_their_means_lie_within_the_tolerance_beyond_the_spread() {
+        let kinds = |gru: (f64, f64)| {
+            [
+                group("lstm", json!("none"), (100.0, 0.0)),
+                group("gru", json!("none"), gru),
+            ]
+        };
+        let mut same: Claim = claim(
+            r#"text = "the encoders are the same size"
+               source = "7.11"
+               metric = "test/cost"
+               alike = [{ "agent.encoder.kind" = "lstm" }, { "agent.encoder.kind" = "gru" }]"#,
+        );
+        // Counts are exact: no spread, and no tolerance unless stated.
+        assert_eq!(same.decide(&kinds((100.0, 0.0))).verdict, Verdict::Holds);
+        assert_eq!(same.decide(&kinds((101.0, 0.0))).verdict, Verdict::Fails);
+        same.tolerance = 0.05;
+        assert_eq!(same.decide(&kinds((104.0, 0.0))).verdict, Verdict::Holds);
+        assert_eq!(same.decide(&kinds((96.0, 0.0))).verdict, Verdict::Holds);
+        // 4 seeds of std 2: a standard error of 1, a margin of 2 around the tolerance's 5.
+        assert_eq!(same.decide(&kinds((102.0, 2.0))).verdict, Verdict::Holds);
+        assert_eq!(same.decide(&kinds((104.0, 2.0))).verdict, Verdict::Leans);
+        assert_eq!(same.decide(&kinds((106.0, 2.0))).verdict, Verdict::Unclear);
+        assert_eq!(same.decide(&kinds((108.0, 2.0))).verdict, Verdict::Fails);
+        // A likeness, like an ordering, needs two groups; a claim names one kind of group list.
+        same.alike.pop();
+        assert!(
+            matches!(same.decide(&kinds((100.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("two groups"))
+        );
+        same.increasing = vec![by_limit(1.0)];
+        assert!(
+            matches!(same.decide(&kinds((100.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("one of"))
+        );
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Summary tables: per group of executions (seeds collapsed), the final test return and cost,
-//! the training return and cost (over all epochs, and after pre-training), R, Z and wall time
-//! as mean ± std over the group's executions, optionally relative to a baseline group; as
-//! JSON, a booktabs table, or CSV.
+//! the training return and cost (over all epochs, and after pre-training), R, Z, wall time and
+//! the actor's parameter count as mean ± std over the group's executions, optionally relative
+//! to a baseline group; as JSON, a booktabs table, or CSV.
 
 use std::collections::BTreeMap;
 
@@ -13,7 +13,7 @@ use crate::store::GroupFigures;
 
 /// Figures taken from each execution's last point of the series: the final evaluation's
 /// (`final/...`, more episodes, at the end of a run) and the last epoch's.
-pub const LAST: [&str; 12] = [
+pub const LAST: [&str; 13] = [
     metrics::TEST_RETURN,
     metrics::TEST_COST,
     metrics::CUMULATIVE_RETURN,
@@ -26,6 +26,7 @@ pub const LAST: [&str; 12] = [
     metrics::FINAL_CUMULATIVE_RETURN,
     metrics::FINAL_CUMULATIVE_COST,
     metrics::FINAL_WALL_TIME,
+    metrics::PARAMETERS_ACTOR,
 ];
 /// Figures averaged over each execution's whole series.
 pub const MEAN: [&str; 2] = [metrics::TRAIN_RETURN, metrics::TRAIN_COST];
@@ -33,7 +34,7 @@ pub const MEAN: [&str; 2] = [metrics::TRAIN_RETURN, metrics::TRAIN_COST];
 /// The columns in order: key, heading, and the figures that give it, the first an execution
 /// has: a finished run's final evaluation, else (a run cut short or still going) its last
 /// epoch.
-const COLUMNS: [(&str, &str, &[&str]); 9] = [
+const COLUMNS: [(&str, &str, &[&str]); 10] = [
     (
         metrics::TEST_RETURN,
         "Test return",
@@ -78,6 +79,11 @@ const COLUMNS: [(&str, &str, &[&str]); 9] = [
         metrics::WALL_TIME,
         "Wall time (s)",
         &[metrics::FINAL_WALL_TIME, metrics::WALL_TIME],
+    ),
+    (
+        metrics::PARAMETERS_ACTOR,
+        "Parameters (actor)",
+        &[metrics::PARAMETERS_ACTOR],
     ),
 ];
 
