@@ -113,8 +113,8 @@ impl Metrics {
                     .push(serde_json::to_value(event).unwrap_or_default());
             }
             Event::Started { step, params, .. } => {
-                // The networks' sizes as points too, so that summary tables have them (one
-                // point each, replaced when a resumed run starts again).
+                // The networks' sizes as points too, so that summary tables have them: one
+                // point each, at index 0 (the store keeps a resumed run's first).
                 let mut p = |name: &str, value: usize| {
                     self.point(name, 0, *step, wall_time, value as f64);
                 };

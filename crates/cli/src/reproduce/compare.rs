@@ -372,6 +372,9 @@ pub struct Decided {
 impl Claim {
     /// The verdict of polab's `groups` on this claim.
     pub fn decide(&self, groups: &[Measured]) -> Decided {
+        if self.tolerance < 0.0 || (self.tolerance != 0.0 && self.alike.is_empty()) {
+            return no_data("`tolerance`, a fraction of at least 0, belongs to an `alike` claim");
+        }
         let mut named = [
             &self.increasing,
             &self.decreasing,
@@ -759,6 +762,10 @@ mod tests {
         same.increasing = vec![by_limit(1.0)];
         assert!(
             matches!(same.decide(&kinds((100.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("one of"))
+        );
+        same.alike.clear();
+        assert!(
+            matches!(same.decide(&kinds((100.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("`tolerance`"))
         );
     }
 
