@@ -292,11 +292,65 @@ fn bench_agents_reports_a_row_per_encoder_length_blocks_and_constraint() {
     assert!(params(6) > params(4), "{text}");
 }
 
+/// A build without the GPU path (`cargo test` without `--features polab-cli/wgpu`; scripts/test
+/// builds it) names the feature.
+#[cfg(not(feature = "wgpu"))]
 #[test]
 fn bench_agents_on_a_gpu_without_the_gpu_build_says_how_to_get_one() {
-    // The tests build polab without the `wgpu` feature.
     let out = polab(&["bench", "agents", "--backend", "gpu", "--json"]);
     assert!(!out.status.success());
     assert!(stderr(&out).contains("--features wgpu"), "{}", stderr(&out));
     assert!(out.stdout.is_empty(), "no cell was measured");
+}
+
+/// The GPU build trains and benches on the machine's GPU (lavapipe, a software Vulkan, in CI);
+/// that its numbers follow the CPU's is `polab-agents`' gpu test.
+#[cfg(feature = "wgpu")]
+#[test]
+fn train_and_bench_run_on_the_gpu_in_the_gpu_build() {
+    let dir = scratch("gpu");
+    let config = write_config(&dir, 60);
+    let out = dir.join("run");
+    let run = polab(&[
+        "train",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--backend",
+        "gpu",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let rows = epoch_rows(&out);
+    assert_eq!(rows.len(), 1 + 1, "a header and one epoch: {rows:?}");
+    assert!(out.join("checkpoint").join("actor.bpk").exists());
+
+    let bench = polab(&[
+        "bench",
+        "agents",
+        "--backend",
+        "gpu",
+        "--encoders",
+        "mlp",
+        "--lengths",
+        "2",
+        "--constrained",
+        "no",
+        "--hidden",
+        "16",
+        "--batch",
+        "16",
+        "--updates",
+        "2",
+        "--steps",
+        "0",
+        "--json",
+    ]);
+    assert!(bench.status.success(), "{}", stderr(&bench));
+    let cell: serde_json::Value = serde_json::from_slice(&bench.stdout).expect("one JSON cell");
+    assert!(
+        cell["updates_per_s"].as_f64().is_some_and(|u| u > 0.0),
+        "{cell}"
+    );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
 }
