@@ -346,11 +346,15 @@ impl Sac {
             &ad,
         ));
         let critic = twin();
-        let schedule = Schedule::new(
-            config.encoder.kind,
-            config.cost_limit.is_some(),
-            crate::threads(),
-        )?;
+        // The update's tasks get threads of their own on the CPU alone. A GPU runs each
+        // kernel on all its cores already, and Burn's wgpu backend computed wrong targets when
+        // two threads issued kernels at once (tests/gpu.rs).
+        let threads = if crate::fused::is_flex(device) {
+            crate::threads()
+        } else {
+            1
+        };
+        let schedule = Schedule::new(config.encoder.kind, config.cost_limit.is_some(), threads)?;
         let safety = config.cost_limit.map(|d| {
             let critic = twin();
             Safety {

@@ -2,7 +2,9 @@
 //! replay buffer and random state) a run resumed on the GPU (wgpu: Burn's layers; in CI
 //! Mesa's software Vulkan, lavapipe) and one resumed on the CPU (flex and polab's fused
 //! layers) draw the same batches and noise, so their losses, temperatures and evaluation
-//! returns agree to the rounding of the two devices' arithmetic.
+//! returns agree to the rounding of the two devices' arithmetic. (It found Burn's wgpu backend
+//! computing wrong targets while the learner's tasks ran on two threads: on a GPU the learner
+//! keeps to one.)
 //!
 //! `cargo test -p polab-agents --features wgpu --test gpu` (the test needs the feature); without
 //! a Vulkan (or Metal, DX12) device it fails, never skips.
@@ -74,14 +76,18 @@ fn resumed(dir: &Path, backend: Backend) -> (EpochRecord, f64) {
     )
 }
 
-/// The CPU's `a` and the GPU's `b` of `figure` agree within `tolerance`, relative to the larger
-/// of 1 and `|a|`.
-fn close(what: &str, figure: &str, a: f64, b: f64, tolerance: f64) {
+/// The CPU's `a` and the GPU's `b` of `figure` agree within [`TOLERANCE`], relative to the
+/// larger of `|a|` and 0.1.
+fn close(what: &str, figure: &str, a: f64, b: f64) {
     assert!(
-        (a - b).abs() <= tolerance * a.abs().max(1.0),
+        (a - b).abs() <= TOLERANCE * a.abs().max(0.1),
         "{what}: {figure}: CPU {a}, GPU {b}"
     );
 }
+
+/// Eight updates from the same state apart: float32 sums over batches in other orders
+/// (lavapipe's differences are some hundred times smaller).
+const TOLERANCE: f64 = 1e-5;
 
 #[test]
 fn a_run_resumed_on_the_gpu_follows_the_cpu() {
@@ -120,27 +126,14 @@ fn a_run_resumed_on_the_gpu_follows_the_cpu() {
             on_cpu.updates > 8,
             "{what}: updates before and after the checkpoint"
         );
-        // Losses are means over the epoch's 8 updates, each a float32 reduction over a batch:
-        // the devices sum in other orders.
-        close(&what, "q_loss", on_cpu.q_loss, on_gpu.q_loss, 1e-3);
-        close(
-            &what,
-            "actor_loss",
-            on_cpu.actor_loss,
-            on_gpu.actor_loss,
-            1e-3,
-        );
-        close(&what, "entropy", on_cpu.entropy, on_gpu.entropy, 1e-3);
-        close(&what, "alpha", on_cpu.alpha, on_gpu.alpha, 1e-4);
+        // Losses are means over the epoch's 8 updates.
+        close(&what, "q_loss", on_cpu.q_loss, on_gpu.q_loss);
+        close(&what, "actor_loss", on_cpu.actor_loss, on_gpu.actor_loss);
+        close(&what, "entropy", on_cpu.entropy, on_gpu.entropy);
+        close(&what, "alpha", on_cpu.alpha, on_gpu.alpha);
         if constrained {
-            close(
-                &what,
-                "cost_q_loss",
-                on_cpu.cost_q_loss,
-                on_gpu.cost_q_loss,
-                1e-3,
-            );
-            close(&what, "sigma", on_cpu.sigma, on_gpu.sigma, 1e-4);
+            close(&what, "cost_q_loss", on_cpu.cost_q_loss, on_gpu.cost_q_loss);
+            close(&what, "sigma", on_cpu.sigma, on_gpu.sigma);
         }
         // Deterministic evaluation episodes of 20 steps, from the same weights to rounding.
         close(
@@ -148,9 +141,8 @@ fn a_run_resumed_on_the_gpu_follows_the_cpu() {
             "test return",
             on_cpu.test_return.mean,
             on_gpu.test_return.mean,
-            1e-3,
         );
-        close(&what, "final test return", final_cpu, final_gpu, 1e-3);
+        close(&what, "final test return", final_cpu, final_gpu);
         std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 }

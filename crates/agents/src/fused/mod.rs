@@ -225,8 +225,14 @@ pub fn unfused_wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
 
 /// Whether `tensor` lives on the flex backend (with or without autodiff).
 fn runs_fused<const D: usize>(tensor: &Tensor<D>) -> bool {
+    is_flex(&tensor.device())
+}
+
+/// Whether `device` (or its autodiff twin) is the flex CPU backend's, which the fused layers
+/// run on.
+pub(crate) fn is_flex(device: &Device) -> bool {
     matches!(
-        tensor.device().inner().as_dispatch(),
+        device.clone().inner().as_dispatch(),
         DispatchDevice::Flex(_)
     )
 }
