@@ -596,8 +596,16 @@ pub(crate) mod tests {
     fn fused_attention_matches_burns_output_and_gradient() {
         let device = Device::flex().autodiff();
         device.seed(13);
-        // The last case splits into two pieces of rows.
-        for (batch, len, heads, dim) in [(3, 1, 1, 3), (5, 7, 2, 3), (2, 16, 4, 5), (70, 4, 3, 2)] {
+        // (70, 4, 3, 2) splits into two pieces of rows; (2, 41, 2, 19) has a window and heads
+        // that no vector width divides, so every product ends in a remainder.
+        let cases = [
+            (3, 1, 1, 3),
+            (5, 7, 2, 3),
+            (2, 16, 4, 5),
+            (70, 4, 3, 2),
+            (2, 41, 2, 19),
+        ];
+        for (batch, len, heads, dim) in cases {
             let normal = Distribution::Normal(0.0, 1.5);
             let qkv =
                 Tensor::<3>::random([batch, len, 3 * heads * dim], normal, &device).require_grad();
