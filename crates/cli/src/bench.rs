@@ -187,15 +187,15 @@ struct Cell {
 }
 
 /// The state of an episode in progress: the environment and the agent's view of it.
-struct Episode {
-    env: Box<dyn Env>,
-    window: Window,
+pub(crate) struct Episode {
+    pub env: Box<dyn Env>,
+    pub window: Window,
 }
 
 impl Episode {
     /// Steps `action`, stores the transition and moves the window, starting a new episode at
     /// the end of one, as `Trainer::run` does.
-    fn step(&mut self, action: &[f32], replay: &mut ReplayBuffer) -> anyhow::Result<()> {
+    pub fn step(&mut self, action: &[f32], replay: &mut ReplayBuffer) -> anyhow::Result<()> {
         let step = self.env.step(action)?;
         replay.push(action, step.reward, step.cost, step.obs, step.terminated);
         self.window.push(step.obs);

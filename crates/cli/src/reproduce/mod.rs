@@ -5,8 +5,10 @@
 
 mod compare;
 mod entry;
+mod estimate;
 mod numbers;
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -61,6 +63,10 @@ pub struct ReproduceArgs {
     /// Submit anew even where the server already holds an entry's experiment.
     #[arg(long)]
     fresh: bool,
+    /// Submit nothing: time each entry's cells here for a few seconds each and print the
+    /// worker-hours its jobs would take at the budget on this machine.
+    #[arg(long, conflicts_with_all = ["server", "fresh"])]
+    estimate: bool,
 }
 
 /// `polab reproduce`.
@@ -75,6 +81,9 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
         .iter()
         .map(|named| prepare(named, &numbers, args.budget))
         .collect::<anyhow::Result<Vec<_>>>()?;
+    if args.estimate {
+        return estimate(&chosen, &specs, args.budget);
+    }
     runtime()?.block_on(async {
         // Local workers stop when this process is told to, or once everything is done.
         let (done, stop) = watch::channel(false);
@@ -244,6 +253,56 @@ fn list(all: &[Named]) -> anyhow::Result<()> {
             named.entry.title
         );
     }
+    Ok(())
+}
+
+/// `polab reproduce --estimate`: each entry's jobs, environment steps, cells and worker-hours
+/// at `budget`, from its cells timed here on the CPU.
+fn estimate(chosen: &[&Named], specs: &[ExperimentSpec], budget: Budget) -> anyhow::Result<()> {
+    println!(
+        "budget `{}`: every cell timed here for about {} s on the CPU with {} threads \
+         (POLAB_THREADS); evaluation episodes costed at the environment's limit",
+        budget.as_str(),
+        estimate::PROBE.as_secs(),
+        polab_agents::threads()
+    );
+    let mut timer = estimate::Timer::new(estimate::PROBE);
+    let mut rows = Vec::with_capacity(chosen.len());
+    for (named, spec) in chosen.iter().zip(specs) {
+        eprintln!("{}:", named.name);
+        let jobs = spec.expand().map_err(anyhow::Error::msg)?;
+        let (mut cells, mut seconds, mut steps) = (BTreeSet::new(), 0.0, 0);
+        for job in &jobs {
+            let (cell, job_seconds) = timer.job(&job.config)?;
+            cells.insert(cell);
+            seconds += job_seconds;
+            steps += job
+                .config
+                .get("steps")
+                .and_then(|s| s.as_u64())
+                .unwrap_or(0);
+        }
+        rows.push((
+            &named.name,
+            jobs.len(),
+            steps,
+            cells.len(),
+            seconds / 3600.0,
+        ));
+    }
+    println!(
+        "{:<20} {:>6} {:>12} {:>6} {:>13}",
+        "entry", "jobs", "steps", "cells", "worker-hours"
+    );
+    for (name, jobs, steps, cells, hours) in &rows {
+        println!("{name:<20} {jobs:>6} {steps:>12} {cells:>6} {hours:>13.2}");
+    }
+    let total: f64 = rows.iter().map(|r| r.4).sum();
+    println!(
+        "in all {total:.1} worker-hours ({} cells); N workers, each on its own core with \
+         POLAB_THREADS=1, take about 1/N of the hours timed so",
+        timer.cells()
+    );
     Ok(())
 }
 
