@@ -131,3 +131,30 @@ fn an_unknown_entry_or_budget_is_an_error_naming_the_choices() {
         assert!(stdout.contains(&name), "{name} is listed: {stdout}");
     }
 }
+
+/// `--estimate` times the entry's cells and prints its worker-hours, and submits nothing: no
+/// store is made. It is not for a server.
+#[test]
+fn an_estimate_times_the_cells_and_submits_nothing() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let run = reproduce(dir.path(), &["figure-7.2", "--estimate"]);
+    let (stdout, stderr) = (text(&run.stdout), text(&run.stderr));
+    assert!(run.status.success(), "{stderr}");
+    let row = stdout
+        .lines()
+        .find(|l| l.starts_with("figure-7.2 "))
+        .unwrap_or_else(|| panic!("a row for the entry: {stdout}"));
+    let fields: Vec<&str> = row.split_whitespace().collect();
+    // Jobs, steps and cells at the smoke budget: three variants of one seed, 64 steps each.
+    assert_eq!(fields[1..4], ["3", "192", "3"], "{row}");
+    let hours: f64 = fields[4].parse().expect("worker-hours");
+    assert!(hours.is_finite() && hours >= 0.0, "{row}");
+    assert_eq!(stderr.matches("training and").count(), 3, "{stderr}");
+    assert!(!dir.path().join("polab.sqlite").exists());
+
+    let server = reproduce(
+        dir.path(),
+        &["figure-7.2", "--estimate", "--server", "http://127.0.0.1:9"],
+    );
+    assert_eq!(server.status.code(), Some(2), "{}", text(&server.stderr));
+}

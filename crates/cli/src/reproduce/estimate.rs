@@ -14,7 +14,7 @@ use serde_json::Value;
 
 use crate::bench::Episode;
 
-/// How long each of a cell's timings runs.
+/// How long a cell's training steps are timed.
 pub const PROBE: Duration = Duration::from_secs(2);
 
 /// The settings of a job that scale its length, not its steps' cost.
@@ -58,13 +58,13 @@ impl StepCosts {
 /// Times cells and remembers them, so that each is timed once however many jobs share it.
 pub struct Timer {
     registry: Registry,
-    /// How long each of a cell's three timings runs (at least a few steps whatever it says).
+    /// How long a cell's training steps are timed (at least a few, whatever it says).
     probe: Duration,
     cells: HashMap<String, StepCosts>,
 }
 
 impl Timer {
-    /// A timer whose timings each run for about `probe`.
+    /// A timer that times each cell's training steps for about `probe`.
     pub fn new(probe: Duration) -> Self {
         Self {
             registry: Registry::standard(),
@@ -95,12 +95,6 @@ impl Timer {
             None => {
                 let costs = time_cell(&train, &self.registry, self.probe)
                     .with_context(|| format!("timing the cell {key}"))?;
-                eprintln!(
-                    "  {}: {:.1} training and {:.0} evaluation steps/s",
-                    describe(&train),
-                    1.0 / costs.train,
-                    1.0 / costs.eval
-                );
                 self.cells.insert(key.clone(), costs);
                 costs
             }
@@ -111,7 +105,7 @@ impl Timer {
 
 /// What sets a cell's speed, for people: `POFlowers320-v0, attention (2 heads) 128 wide, L = 320,
 /// unconstrained`.
-fn describe(config: &TrainConfig) -> String {
+fn describe(config: &TrainConfig, len: usize) -> String {
     let encoder = &config.agent.encoder;
     let kind = serde_json::to_value(encoder.kind)
         .ok()
@@ -122,9 +116,6 @@ fn describe(config: &TrainConfig) -> String {
     } else {
         String::new()
     };
-    let len = config
-        .seq_length
-        .map_or_else(|| "the id's".to_owned(), |l| l.to_string());
     let limit = config
         .agent
         .cost_limit
@@ -167,7 +158,8 @@ fn time_cell(
 
     let (mut random, mut action) = (RandomController::new(config.seed), vec![0.0; dims.action]);
     let batch = config.agent.batch_size;
-    let pretrain = per_step(probe, 4 * batch, || {
+    // Random and deterministic steps cost little beside an update: a quarter of the probe.
+    let pretrain = per_step(probe / 4, 4 * batch, || {
         random.act(&episode.window, &mut action);
         episode.step(&action, &mut replay)
     })?;
@@ -187,7 +179,7 @@ fn time_cell(
         step += 1;
         train_step(step)
     })?;
-    let eval = per_step(probe, 3, || {
+    let eval = per_step(probe / 4, 3, || {
         let action = sac.act(episode.window.as_slice(), 1, false, &mut rng);
         let step = episode.env.step(&action)?;
         episode.window.push(step.obs);
@@ -196,6 +188,12 @@ fn time_cell(
         }
         Ok(())
     })?;
+    eprintln!(
+        "  {}: {:.1} training and {:.0} evaluation steps/s",
+        describe(config, len),
+        1.0 / train,
+        1.0 / eval
+    );
     Ok(StepCosts {
         pretrain,
         train,
