@@ -411,12 +411,14 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         let store = args.database.open().await?;
         let artifacts = args.artifacts.open(&args.database).await?;
         let stop = stop_signal();
+        // The server stops last, once the workers have handed their jobs back through it.
+        let (server_done, server_stop) = watch::channel(false);
         let (addr, server) = start_server(
             store.clone(),
             artifacts,
             args.bind,
             Settings::default(),
-            stop.clone(),
+            server_stop,
         )
         .await?;
         let base = format!("http://{addr}");
@@ -450,6 +452,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             // The workers are done; stop the server too.
             server.abort();
         } else {
+            let _ = server_done.send(true);
             server.await??;
         }
         Ok(())

@@ -158,3 +158,64 @@ fn an_estimate_times_the_cells_and_submits_nothing() {
     );
     assert_eq!(server.status.code(), Some(2), "{}", text(&server.stderr));
 }
+
+/// SIGTERM mid-run: the local workers checkpoint and hand their jobs back through the embedded
+/// server, which stays up until they have (it used to stop at once, and their uploads and
+/// releases found no one to take them), and the process exits cleanly.
+#[test]
+fn sigterm_hands_the_jobs_back_before_the_embedded_server_stops() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let database = format!("sqlite://{}", dir.path().join("polab.sqlite").display());
+    let mut child = Command::new(POLAB)
+        .args([
+            "reproduce",
+            "figure-7.2",
+            "--budget",
+            "laptop",
+            "--workers",
+            "2",
+        ])
+        .args(["--database-url", &database])
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .arg("--from")
+        .arg(thesis_dir())
+        .env("RUST_LOG", "info")
+        .env("POLAB_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("polab starts");
+    let mut lines = BufReader::new(child.stderr.take().expect("stderr")).lines();
+    let mut log = Vec::new();
+    while log
+        .iter()
+        .filter(|l: &&String| l.contains("claimed"))
+        .count()
+        < 2
+    {
+        log.push(
+            lines
+                .next()
+                .expect("both workers claim a job")
+                .expect("a line"),
+        );
+    }
+    // Into their jobs' training, past their first steps.
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let pid = child.id().to_string();
+    let sent = Command::new("kill").args(["-TERM", &pid]).status();
+    assert!(sent.expect("kill runs").success());
+    log.extend(lines.map_while(Result::ok));
+    let status = child.wait().expect("polab exits");
+    let log = log.join("\n");
+    assert!(status.success(), "{log}");
+    assert_eq!(log.matches("Released").count(), 2, "{log}");
+    assert!(
+        !log.contains("unreachable") && !log.contains("failed"),
+        "{log}"
+    );
+}

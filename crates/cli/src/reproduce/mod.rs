@@ -94,6 +94,9 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
                 let _ = forward.send(true);
             }
         });
+        // The embedded server stops last, once its workers have handed their jobs back
+        // through it (a checkpoint's upload, the job's release).
+        let (server_done, server_stop) = watch::channel(false);
         // The embedded server's store, for its workers' tokens.
         let (client, local) = match &args.server {
             Some(url) => (Client::new(url, args.token.clone()), None),
@@ -103,7 +106,7 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
                 let bind = ([127, 0, 0, 1], 0).into();
                 let settings = Settings::default();
                 let (addr, _server) =
-                    start_server(store.clone(), artifacts, bind, settings, stop.clone()).await?;
+                    start_server(store.clone(), artifacts, bind, settings, server_stop).await?;
                 let base = format!("http://{addr}");
                 let token = polab_server::create_token(&store, Role::Submitter, "reproduce")
                     .await?
@@ -173,6 +176,7 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
         for w in workers {
             w.await??;
         }
+        let _ = server_done.send(true);
         Ok(())
     })
 }
