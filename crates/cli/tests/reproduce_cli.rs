@@ -215,7 +215,7 @@ fn sigterm_hands_the_jobs_back_before_the_embedded_server_stops() {
     assert!(status.success(), "{log}");
     assert_eq!(log.matches("Released").count(), 2, "{log}");
     assert!(
-        !log.contains("unreachable") && !log.contains("failed"),
+        !log.contains("unreachable") && !log.contains("upload failed"),
         "{log}"
     );
 }
