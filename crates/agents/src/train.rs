@@ -97,6 +97,17 @@ impl TrainConfig {
         .to_lowercase()
     }
 
+    /// The learner's sizes for this run on `env`, made from `spec`: windows of `seq_length`
+    /// frames, else the id's.
+    pub fn dims(&self, spec: &EnvSpec, env: &dyn Env) -> Dims {
+        Dims {
+            len: self.seq_length.unwrap_or(spec.seq_length),
+            obs: env.observation_space().dim(),
+            action: env.action_space().dim(),
+            horizon: spec.max_episode_steps.unwrap_or(UNLIMITED_HORIZON),
+        }
+    }
+
     /// Checks every setting and that the environment id and its parameters exist in
     /// `registry`, without building anything: what a server asks before it queues a job.
     pub fn check(&self, registry: &Registry) -> Result<(), TrainError> {
@@ -359,13 +370,8 @@ impl Trainer {
             .with_overrides(&config.env_params)?;
         let env = registry.build(&spec)?;
         let eval_env = registry.build(&spec)?;
-        let len = config.seq_length.unwrap_or(spec.seq_length);
-        let dims = Dims {
-            len,
-            obs: env.observation_space().dim(),
-            action: env.action_space().dim(),
-            horizon: spec.max_episode_steps.unwrap_or(UNLIMITED_HORIZON),
-        };
+        let dims = config.dims(&spec, env.as_ref());
+        let len = dims.len;
         let heuristic = if config.uses_heuristic() {
             Some(env.heuristic().ok_or_else(|| ConfigError::NoHeuristic {
                 env: spec.id.clone(),

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use polab_agents::{Backend, Dims, ReplayBuffer, Sac, TrainConfig, resolve_config};
+use polab_agents::{Backend, ReplayBuffer, Sac, TrainConfig, resolve_config};
 use polab_envs::{Controller, RandomController, Registry, Window};
 use rand::SeedableRng;
 use serde_json::Value;
@@ -37,8 +37,8 @@ pub struct StepCosts {
     pub train: f64,
     /// An evaluation step: a deterministic action and the environment's step.
     pub eval: f64,
-    /// Steps an evaluation episode lasts at most (the environment's limit): evaluation is
-    /// costed as if every episode ran to it.
+    /// Steps an evaluation episode lasts at most (the environment's limit, the learner's
+    /// horizon): evaluation is costed as if every episode ran to it.
     pub episode: u64,
 }
 
@@ -137,13 +137,8 @@ fn time_cell(
         .spec(&config.env)?
         .with_overrides(&config.env_params)?;
     let env = registry.build(&spec)?;
-    let len = config.seq_length.unwrap_or(spec.seq_length);
-    let dims = Dims {
-        len,
-        obs: env.observation_space().dim(),
-        action: env.action_space().dim(),
-        horizon: spec.max_episode_steps.unwrap_or(1000),
-    };
+    let dims = config.dims(&spec, env.as_ref());
+    let len = dims.len;
     let device = Backend::Cpu.device().map_err(anyhow::Error::msg)?;
     let mut sac = Sac::new(config.agent.clone(), dims, &device, config.seed)?;
     let mut episode = Episode {
@@ -198,7 +193,7 @@ fn time_cell(
         pretrain,
         train,
         eval,
-        episode: spec.max_episode_steps.map_or(1000, |s| s as u64),
+        episode: dims.horizon as u64,
     })
 }
 
