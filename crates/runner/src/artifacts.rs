@@ -14,6 +14,7 @@
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use polab_api::{Artifact, ArtifactKind, ArtifactUpload, Client, ClientError, JobId};
 use serde_json::{Value, json};
@@ -35,9 +36,16 @@ pub(crate) struct Snapshot {
     pub(crate) dir: PathBuf,
 }
 
+/// Snapshots taken by this process, so that each has a directory of its own: a run stopped
+/// just after an epoch's checkpoint checkpoints the same step again, and the uploader's
+/// discarding the first must not take the second's files with it.
+static TAKEN: AtomicU64 = AtomicU64::new(0);
+
 /// Freezes the checkpoint the trainer just wrote into `dir`.
 pub(crate) fn snapshot(dir: &Path, step: u64) -> std::io::Result<Snapshot> {
-    let to = dir.join(OUTBOX).join(format!("step-{step}"));
+    let taken = TAKEN.fetch_add(1, Ordering::Relaxed);
+    let to = dir.join(OUTBOX).join(format!("step-{step}-{taken}"));
+    // A directory of this name is an earlier process's, left by a crash.
     if to.exists() {
         std::fs::remove_dir_all(&to)?;
     }
@@ -311,6 +319,16 @@ mod tests {
         assert_eq!(checkpoint.sha256, format!("{:x}", Sha256::digest(&bytes)));
         discard(&snapshot);
         assert!(!snapshot.dir.exists() && !checkpoint.path.exists());
+    }
+
+    #[test]
+    fn a_second_snapshot_of_the_same_step_outlives_the_first_discarded() {
+        let dir = run_dir();
+        let first = snapshot(dir.path(), 200).expect("a snapshot");
+        let second = snapshot(dir.path(), 200).expect("another of the same step");
+        discard(&first);
+        let [checkpoint, _] = pack_snapshot(&second).expect("the second packs");
+        assert!(entries(&checkpoint.path).contains(&"checkpoint/actor.bpk".to_string()));
     }
 
     #[test]
