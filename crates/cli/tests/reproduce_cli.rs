@@ -132,8 +132,8 @@ fn an_unknown_entry_or_budget_is_an_error_naming_the_choices() {
     }
 }
 
-/// `--estimate` times the entry's cells and prints its worker-hours, and submits nothing: no
-/// store is made. It is not for a server.
+/// `--estimate` times the entry's cells and prints its worker-hours and its hours on
+/// `--workers`, and submits nothing: no store is made. It is not for a server.
 #[test]
 fn an_estimate_times_the_cells_and_submits_nothing() {
     let dir = tempfile::tempdir().expect("a temporary directory");
@@ -149,6 +149,9 @@ fn an_estimate_times_the_cells_and_submits_nothing() {
     assert_eq!(fields[1..4], ["3", "192", "3"], "{row}");
     let hours: f64 = fields[4].parse().expect("worker-hours");
     assert!(hours.is_finite() && hours >= 0.0, "{row}");
+    assert!(stdout.contains("hours on 2"), "{stdout}");
+    let wall: f64 = fields[5].parse().expect("hours on the workers");
+    assert!(wall <= hours, "{row}");
     assert_eq!(stderr.matches("training and").count(), 3, "{stderr}");
     assert!(!dir.path().join("polab.sqlite").exists());
 

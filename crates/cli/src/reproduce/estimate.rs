@@ -55,6 +55,20 @@ impl StepCosts {
     }
 }
 
+/// The hours `workers` take over jobs of `seconds`, claimed in this order (the queue's, by
+/// id) each by the first worker free: the last job's end.
+pub fn wall_hours(seconds: &[f64], workers: usize) -> f64 {
+    let mut free_at = vec![0.0_f64; workers.max(1)];
+    for job in seconds {
+        let first = free_at
+            .iter_mut()
+            .min_by(|a, b| a.total_cmp(b))
+            .expect("a worker");
+        *first += job;
+    }
+    free_at.into_iter().fold(0.0, f64::max) / 3600.0
+}
+
 /// Times cells and remembers them, so that each is timed once however many jobs share it.
 pub struct Timer {
     registry: Registry,
@@ -245,6 +259,18 @@ mod tests {
         };
         let expected = 500.0 * 1e-4 + (2.0 * 2.0 + 10.0) * 200.0 * 1e-3;
         assert!((costs.job_seconds(&short) - expected).abs() < 1e-9);
+    }
+
+    /// Jobs go to the first worker free, in the queue's order: the long job last leaves the
+    /// other worker idle.
+    #[test]
+    fn the_wall_hours_are_the_last_workers_end() {
+        let hours = |seconds: &[f64], workers| wall_hours(seconds, workers) * 3600.0;
+        assert_eq!(hours(&[10.0, 20.0, 30.0], 1), 60.0);
+        assert_eq!(hours(&[10.0, 20.0, 30.0], 2), 40.0);
+        assert_eq!(hours(&[30.0, 20.0, 10.0], 2), 30.0);
+        assert_eq!(hours(&[10.0, 20.0, 30.0], 3), 30.0);
+        assert_eq!(hours(&[], 2), 0.0);
     }
 
     /// Jobs that differ in seed and step counts share a cell and are timed once; the update

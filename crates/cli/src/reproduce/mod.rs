@@ -51,7 +51,8 @@ pub struct ReproduceArgs {
     database: DatabaseArgs,
     #[command(flatten)]
     artifacts: ArtifactArgs,
-    /// Workers of the embedded server (with `POLAB_THREADS=1`, one per core trains fastest).
+    /// Workers of the embedded server (with `POLAB_THREADS=1`, one per core trains fastest);
+    /// with `--estimate`, the workers its hours are reckoned for.
     #[arg(long, default_value_t = 2)]
     workers: usize,
     /// Each entry's outputs go to OUT/ENTRY/ (and the local workers' checkpoints to OUT/.work/).
@@ -82,7 +83,7 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
         .map(|named| prepare(named, &numbers, args.budget))
         .collect::<anyhow::Result<Vec<_>>>()?;
     if args.estimate {
-        return estimate(&chosen, &specs, args.budget);
+        return estimate(&chosen, &specs, args.budget, args.workers);
     }
     runtime()?.block_on(async {
         // Local workers stop when this process is told to, or once everything is done.
@@ -260,9 +261,14 @@ fn list(all: &[Named]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `polab reproduce --estimate`: each entry's jobs, environment steps, cells and worker-hours
-/// at `budget`, from its cells timed here on the CPU.
-fn estimate(chosen: &[&Named], specs: &[ExperimentSpec], budget: Budget) -> anyhow::Result<()> {
+/// `polab reproduce --estimate`: each entry's jobs, environment steps, cells, worker-hours and
+/// hours on `workers` local workers at `budget`, from its cells timed here on the CPU.
+fn estimate(
+    chosen: &[&Named],
+    specs: &[ExperimentSpec],
+    budget: Budget,
+    workers: usize,
+) -> anyhow::Result<()> {
     println!(
         "budget `{}`: every cell timed here for about {} s on the CPU with {} threads \
          (POLAB_THREADS); evaluation episodes costed at the environment's limit",
@@ -272,14 +278,16 @@ fn estimate(chosen: &[&Named], specs: &[ExperimentSpec], budget: Budget) -> anyh
     );
     let mut timer = estimate::Timer::new(estimate::PROBE);
     let mut rows = Vec::with_capacity(chosen.len());
+    // Every job's seconds, in the order they are submitted and claimed.
+    let mut queue = Vec::new();
     for (named, spec) in chosen.iter().zip(specs) {
         eprintln!("{}:", named.name);
         let jobs = spec.expand().map_err(anyhow::Error::msg)?;
-        let (mut cells, mut seconds, mut steps) = (BTreeSet::new(), 0.0, 0);
+        let (mut cells, mut seconds, mut steps) = (BTreeSet::new(), Vec::new(), 0);
         for job in &jobs {
             let (cell, job_seconds) = timer.job(&job.config)?;
             cells.insert(cell);
-            seconds += job_seconds;
+            seconds.push(job_seconds);
             steps += job
                 .config
                 .get("steps")
@@ -291,21 +299,25 @@ fn estimate(chosen: &[&Named], specs: &[ExperimentSpec], budget: Budget) -> anyh
             jobs.len(),
             steps,
             cells.len(),
-            seconds / 3600.0,
+            seconds.iter().sum::<f64>() / 3600.0,
+            estimate::wall_hours(&seconds, workers),
         ));
+        queue.extend(seconds);
     }
+    let on_workers = format!("hours on {workers}");
     println!(
-        "{:<20} {:>6} {:>12} {:>6} {:>13}",
-        "entry", "jobs", "steps", "cells", "worker-hours"
+        "{:<20} {:>6} {:>12} {:>6} {:>13} {:>11}",
+        "entry", "jobs", "steps", "cells", "worker-hours", on_workers
     );
-    for (name, jobs, steps, cells, hours) in &rows {
-        println!("{name:<20} {jobs:>6} {steps:>12} {cells:>6} {hours:>13.2}");
+    for (name, jobs, steps, cells, hours, wall) in &rows {
+        println!("{name:<20} {jobs:>6} {steps:>12} {cells:>6} {hours:>13.2} {wall:>11.2}");
     }
     let total: f64 = rows.iter().map(|r| r.4).sum();
     println!(
-        "in all {total:.1} worker-hours ({} cells); N workers, each on its own core with \
-         POLAB_THREADS=1, take about 1/N of the hours timed so",
-        timer.cells()
+        "in all {total:.1} worker-hours ({} cells), {:.1} hours on {workers} workers (--workers), \
+         each on a core of its own with POLAB_THREADS=1 and timed as if alone",
+        timer.cells(),
+        estimate::wall_hours(&queue, workers)
     );
     Ok(())
 }
