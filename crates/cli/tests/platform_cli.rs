@@ -201,7 +201,7 @@ async fn assert_complete(client: &Client, execution: ExecutionId) {
 async fn resume_on_another_machine(artifacts: Artifacts) {
     let db = database(polab_server::Dialect::Sqlite).await;
     let settings = Settings {
-        lease: Duration::from_millis(1500),
+        lease: Duration::from_secs(4),
         ..Settings::default()
     };
     let addr = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
@@ -487,7 +487,7 @@ async fn a_worker_exits_once_the_queue_has_stayed_empty_for_its_idle_time() {
         &token,
         dir.path(),
         "w",
-        &["--exit-when-idle", "1.5"],
+        &["--exit-when-idle", "4"],
     );
     // A job that arrives while it waits is trained, and the idle time starts again after it.
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -502,7 +502,7 @@ async fn a_worker_exits_once_the_queue_has_stayed_empty_for_its_idle_time() {
     let runs = executions(&s.anonymous, experiment).await;
     let ended = runs[0].ended_at.expect("ended") - runs[0].started_at;
     assert!(
-        idle >= Duration::from_millis(ended as u64 + 1500),
+        idle >= Duration::from_millis(ended as u64 + 4000),
         "exited {idle:?} after start, the job took {ended} ms"
     );
     let bad = Command::new(POLAB)
@@ -631,7 +631,8 @@ async fn sigterm_reaches_a_command_which_is_killed_after_its_grace_and_the_job_i
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancelled_command_is_stopped_and_its_job_cancelled() {
-    let (s, _db) = platform(Duration::from_millis(600)).await;
+    // A lease long enough that a loaded machine's late heartbeat cannot lose it.
+    let (s, _db) = platform(Duration::from_secs(3)).await;
     let token = worker_token(&s).await;
     let experiment = submit_script(&s, "while :; do sleep 0.05; done", &[1]).await;
     let dir = tempfile::tempdir().expect("dir");

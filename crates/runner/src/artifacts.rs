@@ -36,16 +36,19 @@ pub(crate) struct Snapshot {
     pub(crate) dir: PathBuf,
 }
 
-/// Snapshots taken by this process, so that each has a directory of its own: a run stopped
-/// just after an epoch's checkpoint checkpoints the same step again, and the uploader's
-/// discarding the first must not take the second's files with it.
+/// Snapshots taken by this process, so that each (with the process's id) has a directory of
+/// its own: a run stopped just after an epoch's checkpoint checkpoints the same step again,
+/// and the uploader's discarding the first must not take the second's files with it.
 static TAKEN: AtomicU64 = AtomicU64::new(0);
 
 /// Freezes the checkpoint the trainer just wrote into `dir`.
 pub(crate) fn snapshot(dir: &Path, step: u64) -> std::io::Result<Snapshot> {
     let taken = TAKEN.fetch_add(1, Ordering::Relaxed);
-    let to = dir.join(OUTBOX).join(format!("step-{step}-{taken}"));
-    // A directory of this name is an earlier process's, left by a crash.
+    let process = std::process::id();
+    let to = dir
+        .join(OUTBOX)
+        .join(format!("step-{step}-{process}-{taken}"));
+    // A directory of this name is a process's of the same id before, left by a crash.
     if to.exists() {
         std::fs::remove_dir_all(&to)?;
     }

@@ -142,7 +142,9 @@ impl Artifacts {
     }
 
     async fn probe(&self) -> Result<(), object_store::Error> {
-        let key = Path::from(".polab/probe");
+        // A key of its own: servers starting together on one store must not delete each
+        // other's probe.
+        let key = Path::from(format!(".polab/probe-{:016x}", rand::random::<u64>()));
         self.store
             .put(&key, PutPayload::from_static(b"polab"))
             .await?;
