@@ -23,7 +23,8 @@ const { chromium } = (() => {
 const BASE = (process.env.POLAB_URL || '').replace(/\/$/, '');
 const TOKEN = process.env.POLAB_TOKEN || '';
 const STEP_MS = 20_000;
-const TOTAL_MS = 60_000;
+// A guard against a hang, not a measure of speed: a loaded 2-core machine may start Chromium slowly.
+const TOTAL_MS = 180_000;
 // The series the result checks sort, filter, hover and chart by.
 const METRIC = 'test/return';
 // A token no server holds.
