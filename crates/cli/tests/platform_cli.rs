@@ -527,13 +527,15 @@ async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_outp
     let (s, _db) = platform(Duration::from_secs(10)).await;
     let token = worker_token(&s).await;
     // Checks what it is given: the config twice, the seed, an attempt's token (never the
-    // worker's), a directory of its own; then exits with its seed less one.
+    // worker's), a directory of its own; then writes a line that is not UTF-8 and one to
+    // stderr, which the tail keeps in order, and exits with its seed less one.
     let script = r#"
         echo "seed $POLAB_SEED of job $POLAB_JOB_ID, attempt $POLAB_ATTEMPT"
         test "$(cat "$POLAB_CONFIG_FILE")" = "$POLAB_CONFIG" || exit 9
         case "$POLAB_CONFIG" in *'"lr":0.5'*) ;; *) exit 8 ;; esac
         case "$POLAB_TOKEN" in polab_attempt_*) ;; *) exit 7 ;; esac
         test -d "$POLAB_WORK_DIR" && test -n "$POLAB_SERVER" || exit 6
+        printf 'not \377 UTF-8\n'
         echo "about to end" >&2
         exit $((POLAB_SEED - 1))"#;
     let experiment = submit_script(&s, script, &[1, 3]).await;
@@ -556,7 +558,9 @@ async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_outp
     let error = jobs[1].error.clone().unwrap_or_default();
     assert!(error.contains("exited with status 2"), "{error}");
     assert!(
-        error.contains("seed 3 of job 2, attempt 1") && error.ends_with("about to end"),
+        error.contains("seed 3 of job 2, attempt 1")
+            && error.contains("not \u{FFFD} UTF-8\nabout to end")
+            && error.ends_with("about to end"),
         "the end of its output: {error}"
     );
     let jobs = s.anonymous.jobs(missing).await.expect("jobs");

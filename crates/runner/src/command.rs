@@ -9,7 +9,7 @@
 //! cannot stop it; its uploads are refused once the lease has expired.
 
 use std::collections::VecDeque;
-use std::io::Write;
+use std::io::{BufRead, BufReader, PipeReader, Write};
 use std::path::Path;
 use std::process::{ExitStatus, Stdio};
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -17,7 +17,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use polab_api::Claim;
-use tokio::io::{AsyncBufReadExt, AsyncRead, BufReader};
 use tokio::process::Child;
 
 use crate::{Ended, KEEP_GOING, WorkError, WorkerConfig};
@@ -71,17 +70,15 @@ impl Tail {
     }
 }
 
-/// Copies a stream of the program's into its log file and the shared tail, line by line.
-async fn drain(
-    stream: impl AsyncRead + Unpin,
-    log: Arc<Mutex<std::fs::File>>,
-    tail: Arc<Mutex<Tail>>,
-) {
-    let mut lines = BufReader::new(stream).lines();
-    while let Ok(Some(line)) = lines.next_line().await {
-        if let Ok(mut log) = log.lock() {
-            let _ = writeln!(log, "{line}");
-        }
+/// Copies the program's output into its log file and the shared tail, line by line, until
+/// the last writer closes it; on a thread of its own, since reading a pipe blocks. Bytes that
+/// are not UTF-8 are replaced, not a reason to stop reading: a program whose output is not
+/// read blocks once the pipe is full.
+fn drain(output: PipeReader, mut log: std::fs::File, tail: &Mutex<Tail>) {
+    for line in BufReader::new(output).split(b'\n') {
+        let Ok(line) = line else { break };
+        let line = String::from_utf8_lossy(&line).into_owned();
+        let _ = writeln!(log, "{line}");
         if let Ok(mut tail) = tail.lock() {
             tail.push(line);
         }
@@ -144,12 +141,13 @@ pub(crate) async fn run(
     let config_file = dir.join("config.json");
     std::fs::write(&config_file, &config_text)?;
     let seed = claim.config.get("seed").map(|s| s.to_string());
-    let log = Arc::new(Mutex::new(
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(dir.join("output.log"))?,
-    ));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("output.log"))?;
+    // One pipe for both of the program's streams, so that its lines reach the log (and a
+    // failure's tail) in the order it wrote them.
+    let (output, output_writer) = std::io::pipe()?;
     let mut process = tokio::process::Command::new(program);
     process
         .args(args)
@@ -162,8 +160,8 @@ pub(crate) async fn run(
         .env(vars::SEED, seed.unwrap_or_default())
         .env(vars::WORK_DIR, dir)
         .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stdout(output_writer.try_clone()?)
+        .stderr(output_writer)
         .kill_on_drop(true);
     // The worker's own token never reaches the program: only the attempt's does.
     match &claim.token {
@@ -180,14 +178,13 @@ pub(crate) async fn run(
     };
     tracing::info!(job = %claim.job_id, command = %command.join(" "), "started the job's command");
 
+    // The command's copies of the pipe's writing end go, or its reading would never end.
+    drop(process);
     let tail = Arc::new(Mutex::new(Tail::default()));
-    let mut drains = Vec::new();
-    if let Some(out) = child.stdout.take() {
-        drains.push(tokio::spawn(drain(out, log.clone(), tail.clone())));
-    }
-    if let Some(err) = child.stderr.take() {
-        drains.push(tokio::spawn(drain(err, log.clone(), tail.clone())));
-    }
+    let drained = {
+        let tail = tail.clone();
+        tokio::task::spawn_blocking(move || drain(output, log, &tail))
+    };
 
     let group = child.id();
     let mut kill_at = None;
@@ -212,11 +209,9 @@ pub(crate) async fn run(
         }
     };
     // The job ends with its program: what the program left running in its group goes too, and
-    // with it the last holders of its output pipes.
+    // with it the last holders of its output pipe.
     kill(&mut child, group);
-    for drained in drains {
-        let _ = tokio::time::timeout(Duration::from_secs(5), drained).await;
-    }
+    let _ = tokio::time::timeout(Duration::from_secs(5), drained).await;
     if kill_at.is_some() {
         return Ok(Ended::Stopped);
     }
