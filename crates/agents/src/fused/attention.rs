@@ -13,7 +13,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp, flush_vanished, vectorized};
+use super::simd::{dot, exp_nonpositive, flush_vanished, vectorized};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -244,7 +244,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
             let (max, total) = stats.split_at(len);
             for column in probs.chunks_exact_mut(len) {
                 for ((x, m), t) in column.iter_mut().zip(max).zip(total) {
-                    *x = flush_vanished(exp(*x - m) * t);
+                    *x = flush_vanished(exp_nonpositive(*x - m) * t);
                 }
             }
             // dP, dV, and P . dP per query.
@@ -281,8 +281,8 @@ impl WithSimd for AttentionRowsBackward<'_> {
 }
 
 /// The softmax of every row of a block kept transposed (`[L keys, L queries]`), in place,
-/// through [`exp`]; leaves each query's maximum score in `max` and the reciprocal of its sum of
-/// exponentials in `total`.
+/// through [`exp_nonpositive`]; leaves each query's maximum score in `max` and the reciprocal
+/// of its sum of exponentials in `total`.
 #[inline(always)]
 fn softmax_columns<S: Simd>(simd: S, block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
     let len = max.len();
@@ -304,7 +304,7 @@ fn softmax_columns<S: Simd>(simd: S, block: &mut [f32], max: &mut [f32], total: 
     total.fill(0.0);
     for column in block.chunks_exact_mut(len) {
         for ((x, m), t) in column.iter_mut().zip(&*max).zip(total.iter_mut()) {
-            *x = exp(*x - m);
+            *x = exp_nonpositive(*x - m);
             *t += *x;
         }
     }

@@ -41,6 +41,33 @@ pub fn exp(x: f32) -> f32 {
     er * f32::from_bits(biased << 23)
 }
 
+/// `e^x` for `x <= 0`, a softmax's score less its maximum, in fewer instructions than
+/// [`exp`]: `2^y` for `y = x log2 e`, whose split into `k = round(y)` and `f = y - k` is
+/// exact (where `e^x`'s needs two steps), and a degree-5 polynomial for `2^f` (|f| <= 1/2,
+/// fitted here for relative error, within 3e-7). Weights are normalised, so what `y`'s
+/// rounding costs the smallest is far below what they weigh. Below `2^-125` it stays at
+/// about `2^-125`, a weight that has vanished, never subnormal; NaN stays NaN.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0;
+    let y = x * std::f32::consts::LOG2_E;
+    // A comparison, not `f32::max`, so that NaN passes (and the lanes stay vectors).
+    let y = if y < -125.0 { -125.0 } else { y };
+    let shifted = y + SHIFT;
+    let k = shifted - SHIFT;
+    let f = y - k;
+    let p = 1.327_641_8e-3_f32.mul_add(f, 9.675_541e-3);
+    let p = p.mul_add(f, 5.550_713_5e-2);
+    let p = p.mul_add(f, 0.240_221_2);
+    let p = p.mul_add(f, 0.693_146_94);
+    let p = p.mul_add(f, 1.0);
+    let biased = shifted
+        .to_bits()
+        .wrapping_sub(SHIFT.to_bits())
+        .wrapping_add(127);
+    p * f32::from_bits(biased << 23)
+}
+
 /// The logistic function through [`exp`].
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
@@ -171,6 +198,19 @@ mod tests {
             "saturates above"
         );
         assert!(sigmoid(-200.0) < 1e-37 && sigmoid(200.0) == 1.0);
+        for i in -3480..=0 {
+            let x = i as f32 * 0.025;
+            let e = f64::from(x).exp();
+            assert!(
+                (f64::from(exp_nonpositive(x)) - e).abs() <= 4e-7 * e + 1e-9,
+                "exp_nonpositive({x}) = {} vs {e}",
+                exp_nonpositive(x)
+            );
+        }
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        let floor = exp_nonpositive(-1000.0);
+        assert!(floor.is_normal() && floor < 1e-37, "{floor}");
+        assert!(exp_nonpositive(f32::NAN).is_nan());
         for tiny in [1e-31, -1e-36, f32::MIN_POSITIVE / 4.0] {
             assert_eq!(flush_vanished(tiny), 0.0, "{tiny} has vanished");
         }
