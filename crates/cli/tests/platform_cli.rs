@@ -545,12 +545,24 @@ async fn a_command_job_gets_its_config_and_its_failure_keeps_the_end_of_its_outp
     let missing = s.submitter.submit(&missing).await.expect("submitted").id;
     let dir = tempfile::tempdir().expect("dir");
     // A program that leaves a process behind, holding its output open: the job ends with the
-    // program all the same, and what it left is killed.
-    let leftover = dir.path().join("leftover.pid");
-    let careless = format!("sleep 60 & echo $! > '{}'; echo done", leftover.display());
+    // program all the same, and what it left is killed. One that escaped the group (setsid)
+    // and holds the output open for two minutes keeps neither the job nor the worker's exit.
+    let (leftover, escaped) = (
+        dir.path().join("leftover.pid"),
+        dir.path().join("escaped.pid"),
+    );
+    let careless = format!(
+        "sleep 60 & echo $! > '{}'; setsid sleep 120 & echo $! > '{}'; echo done",
+        leftover.display(),
+        escaped.display()
+    );
     let careless = submit_script(&s, &careless, &[1]).await;
     let mut w = worker(&s.url(), &token, dir.path(), "w", true);
-    assert!(wait_exit(&mut w, Duration::from_secs(60)).success());
+    let exited = wait_exit(&mut w, Duration::from_secs(60));
+    if let Ok(pid) = std::fs::read_to_string(&escaped) {
+        let _ = Command::new("kill").arg(pid.trim()).status();
+    }
+    assert!(exited.success());
 
     let jobs = s.anonymous.jobs(experiment).await.expect("jobs");
     assert_eq!(jobs[0].state, JobState::Succeeded, "{:?}", jobs[0].error);

@@ -71,7 +71,7 @@ impl Tail {
 }
 
 /// Copies the program's output into its log file and the shared tail, line by line, until
-/// the last writer closes it; on a thread of its own, since reading a pipe blocks. Bytes that
+/// the last writer closes it (reading a pipe blocks: a thread's work). Bytes that
 /// are not UTF-8 are replaced, not a reason to stop reading: a program whose output is not
 /// read blocks once the pipe is full.
 fn drain(output: PipeReader, mut log: std::fs::File, tail: &Mutex<Tail>) {
@@ -181,10 +181,16 @@ pub(crate) async fn run(
     // The command's copies of the pipe's writing end go, or its reading would never end.
     drop(process);
     let tail = Arc::new(Mutex::new(Tail::default()));
-    let drained = {
+    // A thread of its own, not the runtime's blocking pool, whose shutdown would wait on a
+    // process that escaped the group and holds the pipe open.
+    let (drained_tx, drained) = tokio::sync::oneshot::channel();
+    {
         let tail = tail.clone();
-        tokio::task::spawn_blocking(move || drain(output, log, &tail))
-    };
+        std::thread::spawn(move || {
+            drain(output, log, &tail);
+            let _ = drained_tx.send(());
+        });
+    }
 
     let group = child.id();
     let mut kill_at = None;
