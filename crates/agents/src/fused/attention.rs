@@ -13,7 +13,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp_nonpositive, flush_vanished, vectorized};
+use super::simd::{dot, exp_nonpositive, flush_vanished, vectorized_along};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -29,14 +29,17 @@ pub(super) fn attention_forward(
         let qkv = qkv.narrow(0, start, rows);
         let mut out = vec![0.0; rows * len * heads * dim];
         let mut stats = vec![0.0; if keep { 2 * rows * heads * len } else { 0 }];
-        vectorized(AttentionRows {
-            qkv: &values(&qkv),
+        vectorized_along(
             len,
-            heads,
-            dim,
-            out: &mut out,
-            stats: keep.then_some(&mut stats[..]),
-        });
+            AttentionRows {
+                qkv: &values(&qkv),
+                len,
+                heads,
+                dim,
+                out: &mut out,
+                stats: keep.then_some(&mut stats[..]),
+            },
+        );
         let tape = keep.then(|| AttentionTape { qkv, stats, heads });
         (tensor(out, [rows, len, heads * dim]), tape)
     });
@@ -54,15 +57,18 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
         let tape = &tapes[start / PIECE_ROWS];
         let [_, len, width] = dims3(&tape.qkv);
         let mut dqkv = vec![0.0; rows * len * width];
-        vectorized(AttentionRowsBackward {
-            qkv: &values(&tape.qkv),
-            stats: &tape.stats,
-            dout: &values(&grad.narrow(0, start, rows)),
+        vectorized_along(
             len,
-            heads: tape.heads,
-            dim: width / (3 * tape.heads),
-            dqkv: &mut dqkv,
-        });
+            AttentionRowsBackward {
+                qkv: &values(&tape.qkv),
+                stats: &tape.stats,
+                dout: &values(&grad.narrow(0, start, rows)),
+                len,
+                heads: tape.heads,
+                dim: width / (3 * tape.heads),
+                dqkv: &mut dqkv,
+            },
+        );
         tensor(dqkv, [rows, len, width])
     });
     Flex::float_cat(pieces, 0)
@@ -315,6 +321,74 @@ fn softmax_columns<S: Simd>(simd: S, block: &mut [f32], max: &mut [f32], total: 
     for column in block.chunks_exact_mut(len) {
         for (x, t) in column.iter_mut().zip(&*total) {
             *x = flush_vanished(*x * t);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn run<K: WithSimd>(scalar: bool, len: usize, kernel: K) -> K::Output {
+        if scalar {
+            pulp::Simd::vectorize(pulp::Scalar::new(), kernel)
+        } else {
+            vectorized_along(len, kernel)
+        }
+    }
+
+    /// The forward's output and statistics and the backward's gradient of `qkv`, for `rows`
+    /// rows, lane by lane in scalar code or in the vector instructions the kernels run with.
+    fn attention(scalar: bool, rows: usize, len: usize, heads: usize, dim: usize) -> [Vec<f32>; 3] {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(len as u64);
+        let mut random =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-2.0..2.0)).collect() };
+        let (qkv, dout) = (
+            random(rows * len * 3 * heads * dim),
+            random(rows * len * heads * dim),
+        );
+        let (mut out, mut stats) = (vec![0.0; dout.len()], vec![0.0; 2 * rows * heads * len]);
+        let kernel = AttentionRows {
+            qkv: &qkv,
+            len,
+            heads,
+            dim,
+            out: &mut out,
+            stats: Some(&mut stats),
+        };
+        run(scalar, len, kernel);
+        let mut dqkv = vec![0.0; qkv.len()];
+        let kernel = AttentionRowsBackward {
+            qkv: &qkv,
+            stats: &stats,
+            dout: &dout,
+            len,
+            heads,
+            dim,
+            dqkv: &mut dqkv,
+        };
+        run(scalar, len, kernel);
+        [out, stats, dqkv]
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_scalar_codes_bits() {
+        // 16 and 48 run under AVX-512 where the CPU has it, 40 (a remainder of 8) under AVX2.
+        for len in [16, 40, 48] {
+            let scalar = attention(true, 2, len, 2, 3);
+            let vector = attention(false, 2, len, 2, 3);
+            for (what, (s, v)) in ["output", "statistics", "gradient"]
+                .iter()
+                .zip(scalar.iter().zip(&vector))
+            {
+                let bits = |x: &[f32]| x.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(s), bits(v), "{what} at L = {len}");
+                assert!(
+                    s.iter().any(|x| *x != 0.0),
+                    "{what} at L = {len} is not all zeros"
+                );
+            }
         }
     }
 }

@@ -13,6 +13,19 @@ pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
     pulp::Arch::new().dispatch(kernel)
 }
 
+/// [`vectorized`], but under AVX-512 where the kernel's loops run `lanes` long and that is a
+/// multiple of sixteen, so that no remainder is left to scalar code. The kernels' arithmetic
+/// is written lane by lane, so both instruction sets give the same bits.
+pub(super) fn vectorized_along<K: pulp::WithSimd>(lanes: usize, kernel: K) -> K::Output {
+    #[cfg(target_arch = "x86_64")]
+    if lanes % 16 == 0
+        && let Some(simd) = pulp::x86::V4::try_new()
+    {
+        return pulp::Simd::vectorize(simd, kernel);
+    }
+    vectorized(kernel)
+}
+
 /// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
 /// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`), in
 /// fused multiply-adds; within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
