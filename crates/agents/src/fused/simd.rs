@@ -18,7 +18,7 @@ pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
 /// is written lane by lane, so both instruction sets give the same bits.
 pub(super) fn vectorized_along<K: pulp::WithSimd>(lanes: usize, kernel: K) -> K::Output {
     #[cfg(target_arch = "x86_64")]
-    if lanes % 16 == 0
+    if lanes.is_multiple_of(16)
         && let Some(simd) = pulp::x86::V4::try_new()
     {
         return pulp::Simd::vectorize(simd, kernel);
