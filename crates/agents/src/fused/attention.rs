@@ -111,7 +111,8 @@ fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, ro
 /// is stored once, where adding the rows one by one stored it once per row.
 #[inline(always)]
 fn combine(out: &mut [f32], coefficients: &[f32], rows: &[f32]) {
-    let done = combine_stripes::<32>(out, coefficients, rows, 0);
+    let done = combine_stripes::<64>(out, coefficients, rows, 0);
+    let done = combine_stripes::<32>(out, coefficients, rows, done);
     let done = combine_stripes::<8>(out, coefficients, rows, done);
     combine_stripes::<1>(out, coefficients, rows, done);
 }
@@ -374,8 +375,9 @@ mod tests {
 
     #[test]
     fn every_instruction_set_gives_the_scalar_codes_bits() {
-        // 16 and 48 run under AVX-512 where the CPU has it, 40 (a remainder of 8) under AVX2.
-        for len in [16, 40, 48] {
+        // 16, 48 and 80 run under AVX-512 where the CPU has it, 40 (a remainder of 8) under
+        // AVX2; 80 takes every width of `combine`'s stripes.
+        for len in [16, 40, 48, 80] {
             let scalar = attention(true, 2, len, 2, 3);
             let vector = attention(false, 2, len, 2, 3);
             for (what, (s, v)) in ["output", "statistics", "gradient"]
