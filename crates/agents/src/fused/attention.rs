@@ -86,12 +86,14 @@ pub(super) struct AttentionTape {
 }
 
 /// `dim` units at `offset` of every position of `rows` (`len` rows `width` wide), laid out
-/// `[H, L]` so that loops over the window's positions run along contiguous memory.
+/// `[H, L]` so that loops over the window's positions run along contiguous memory. Written
+/// as iterators, a unit's column at a time: indexed, every move was a bounds check.
 #[inline(always)]
 fn gather(rows: &[f32], width: usize, offset: usize, len: usize, dim: usize, into: &mut [f32]) {
-    for s in 0..len {
-        for i in 0..dim {
-            into[i * len + s] = rows[s * width + offset + i];
+    for (i, lane) in into[..dim * len].chunks_exact_mut(len).enumerate() {
+        let column = rows[offset + i..].iter().step_by(width);
+        for (x, from) in lane.iter_mut().zip(column) {
+            *x = *from;
         }
     }
 }
@@ -99,9 +101,10 @@ fn gather(rows: &[f32], width: usize, offset: usize, len: usize, dim: usize, int
 /// The inverse of [`gather`]: `[H, L]` back into `dim` units at `offset` of every position.
 #[inline(always)]
 fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, rows: &mut [f32]) {
-    for s in 0..len {
-        for i in 0..dim {
-            rows[s * width + offset + i] = from[i * len + s];
+    for (i, lane) in from[..dim * len].chunks_exact(len).enumerate() {
+        let column = rows[offset + i..].iter_mut().step_by(width);
+        for (to, x) in column.zip(lane) {
+            *to = *x;
         }
     }
 }
