@@ -116,6 +116,7 @@ fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, ro
 fn combine(out: &mut [f32], coefficients: &[f32], rows: &[f32]) {
     let done = combine_stripes::<64>(out, coefficients, rows, 0);
     let done = combine_stripes::<32>(out, coefficients, rows, done);
+    let done = combine_stripes::<16>(out, coefficients, rows, done);
     let done = combine_stripes::<8>(out, coefficients, rows, done);
     combine_stripes::<1>(out, coefficients, rows, done);
 }
