@@ -315,13 +315,25 @@ fn a_missing_interpreter_is_an_error_naming_the_pip_command() {
 
 /// An executable shell script in a fresh temporary directory; returns the directory and the
 /// script's path.
+///
+/// A child process writes it: a file this process held open for writing would be inherited
+/// by any process another test forks meanwhile, and running the script while such a copy is
+/// still open fails with "Text file busy".
 fn script(name: &str, body: &str) -> (std::path::PathBuf, std::path::PathBuf) {
-    use std::os::unix::fs::PermissionsExt;
     let dir = std::env::temp_dir().join(format!("polab-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let path = dir.join(name);
-    std::fs::write(&path, format!("#!/bin/sh\n{body}\n")).expect("write");
-    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    let status = std::process::Command::new("sh")
+        .args([
+            "-c",
+            "printf '%s\\n' \"$1\" > \"$2\" && chmod 755 \"$2\"",
+            "sh",
+        ])
+        .arg(format!("#!/bin/sh\n{body}"))
+        .arg(&path)
+        .status()
+        .expect("sh");
+    assert!(status.success(), "writing {}: {status}", path.display());
     (dir, path)
 }
 
