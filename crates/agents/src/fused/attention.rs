@@ -111,7 +111,9 @@ fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, ro
 
 /// `out = sum_r coefficients[r] rows[r]`, for rows as long as `out` laid one after another.
 /// A stripe of lanes at a time, its sums held in registers through all the rows: each output
-/// is stored once, where adding the rows one by one stored it once per row.
+/// is stored once, where adding the rows one by one stored it once per row. The widest
+/// stripe keeps eight vectors of sums in flight along chains of hundreds of rows; 16 lanes
+/// are one AVX-512 vector, a whole window of 16.
 #[inline(always)]
 fn combine(out: &mut [f32], coefficients: &[f32], rows: &[f32]) {
     let done = combine_stripes::<64>(out, coefficients, rows, 0);
