@@ -130,6 +130,18 @@ fn an_unknown_entry_or_budget_is_an_error_naming_the_choices() {
     for name in entries() {
         assert!(stdout.contains(&name), "{name} is listed: {stdout}");
     }
+    // The columns line up under the header whatever the names' lengths: every row's thesis
+    // jobs/steps ends where its heading does.
+    let mut lines = stdout.lines();
+    let header = lines.next().expect("a header");
+    let end = header.find("thesis jobs/steps").expect("the heading") + "thesis jobs/steps".len();
+    for row in lines {
+        let (cell, rest) = row.split_at(end);
+        assert!(
+            cell.ends_with(|c: char| c.is_ascii_digit()) && rest.starts_with(' '),
+            "aligned with the header:\n{header}\n{row}"
+        );
+    }
 }
 
 /// `--estimate` times the entry's cells and prints its worker-hours and its hours on

@@ -227,8 +227,9 @@ fn prepare(
 
 /// `polab reproduce list`: each entry with its jobs and environment steps at every budget.
 fn list(all: &[Named]) -> anyhow::Result<()> {
+    let width = all.iter().map(|n| n.name.len()).max().unwrap_or(0);
     println!(
-        "{:<14} {:>17} {:>17} {:>11}  title",
+        "{:<width$} {:>17} {:>17} {:>11}  title",
         "entry", "thesis jobs/steps", "laptop jobs/steps", "smoke jobs"
     );
     for named in all {
@@ -250,7 +251,7 @@ fn list(all: &[Named]) -> anyhow::Result<()> {
             size(Budget::Smoke)?,
         );
         println!(
-            "{:<14} {:>17} {:>17} {:>11}  {}",
+            "{:<width$} {:>17} {:>17} {:>11}  {}",
             named.name,
             format!("{} / {}", thesis.0, thesis.1),
             format!("{} / {}", laptop.0, laptop.1),
