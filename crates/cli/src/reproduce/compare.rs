@@ -267,6 +267,12 @@ pub struct Claim {
     /// Groups along which the metric falls.
     #[serde(default)]
     pub decreasing: Vec<Selector>,
+    /// Groups the first of which has the highest metric: above each of the others.
+    #[serde(default)]
+    pub highest: Vec<Selector>,
+    /// Groups the first of which has the lowest metric: below each of the others.
+    #[serde(default)]
+    pub lowest: Vec<Selector>,
     /// Groups whose metric is the first's, within `tolerance`.
     #[serde(default)]
     pub alike: Vec<Selector>,
@@ -378,6 +384,8 @@ impl Claim {
         let mut named = [
             &self.increasing,
             &self.decreasing,
+            &self.highest,
+            &self.lowest,
             &self.alike,
             &self.groups,
         ]
@@ -385,8 +393,8 @@ impl Claim {
         .filter(|c| !c.is_empty());
         let (Some(chain), None) = (named.next(), named.next()) else {
             return no_data(
-                "a claim names its groups in one of `increasing`, `decreasing`, `alike` and \
-                 `groups`",
+                "a claim names its groups in one of `increasing`, `decreasing`, `highest`, \
+                 `lowest`, `alike` and `groups`",
             );
         };
         let mut evidence = Vec::new();
@@ -420,6 +428,15 @@ impl Claim {
                     .iter()
                     .map(|(_, s)| alike(first, at(s), self.tolerance)),
             )
+        } else if !self.highest.is_empty() || !self.lowest.is_empty() {
+            let (first, top) = (at(&evidence[0].1), !self.highest.is_empty());
+            weakest(evidence[1..].iter().map(|(_, s)| {
+                if top {
+                    below(at(s), first)
+                } else {
+                    below(first, at(s))
+                }
+            }))
         } else {
             let rising = !self.increasing.is_empty();
             weakest(evidence.windows(2).map(|w| {
@@ -727,6 +744,39 @@ mod tests {
         rises.increasing.reverse();
         assert_eq!(rises.decide(&wide).verdict, Verdict::Unclear);
         assert_eq!(rises.decide(&close).verdict, Verdict::Fails);
+    }
+
+    #[test]
+    fn the_highest_and_the_lowest_are_compared_with_each_other_group_not_along_a_chain() {
+        let groups = [
+            group("mlp", json!(1.0), (0.1, 0.2)),
+            group("mlp", json!(20.0), (3.0, 0.2)),
+            group("mlp", json!(40.0), (2.0, 0.2)),
+        ];
+        let mut top: Claim = claim(
+            r#"text = "d = 20 costs the most"
+               source = "7.9"
+               metric = "test/cost"
+               highest = [{ "agent.cost_limit" = 20.0 }, { "agent.cost_limit" = 1.0 }, { "agent.cost_limit" = 40.0 }]"#,
+        );
+        // Not an ordering: 0.1 and 2.0 lie in no order, both below 3.0.
+        assert_eq!(top.decide(&groups).verdict, Verdict::Holds);
+        assert_eq!(top.decide(&groups).evidence[0].1.mean, 3.0);
+        top.highest.swap(0, 2);
+        assert_eq!(top.decide(&groups).verdict, Verdict::Fails);
+        let bottom = Claim {
+            lowest: top.highest.drain(..).collect(),
+            ..top.clone()
+        };
+        // d = 40 (2.0) is not below d = 1 (0.1).
+        assert_eq!(bottom.decide(&groups).verdict, Verdict::Fails);
+        let mut least = bottom.clone();
+        least.lowest.swap(0, 1);
+        assert_eq!(least.decide(&groups).verdict, Verdict::Holds);
+        least.highest = vec![by_limit(1.0)];
+        assert!(
+            matches!(least.decide(&groups).verdict, Verdict::NoData(why) if why.contains("one of"))
+        );
     }
 
     #[test]
