@@ -276,7 +276,13 @@ pub struct Claim {
     /// Groups whose metric is the first's, within `tolerance`.
     #[serde(default)]
     pub alike: Vec<Selector>,
-    /// How far, as a fraction of the first group's mean, `alike` groups may lie from it.
+    /// Groups along which the metric grows by `ratio` at each step, within `tolerance` of it.
+    #[serde(default)]
+    pub growth: Vec<Selector>,
+    /// Each step's ratio of means in a `growth` claim.
+    pub ratio: Option<f64>,
+    /// How far, as a fraction of the first group's mean (of `ratio` in a `growth` claim),
+    /// `alike` groups may lie from it.
     #[serde(default)]
     pub tolerance: f64,
     /// Groups whose metric lies below `below` or above `above`.
@@ -351,6 +357,17 @@ fn alike(a: (f64, f64), b: (f64, f64), tolerance: f64) -> Verdict {
     }
 }
 
+/// The ratio `b / a` of two means and its standard error, to first order (the delta method);
+/// `None` where `a` is 0.
+fn step_ratio(a: (f64, f64), b: (f64, f64)) -> Option<(f64, f64)> {
+    let ((ma, sa), (mb, sb)) = (a, b);
+    if ma == 0.0 {
+        return None;
+    }
+    let r = mb / ma;
+    Some((r, sb.hypot(r * sa) / ma.abs()))
+}
+
 /// The weakest of some verdicts.
 fn weakest(verdicts: impl IntoIterator<Item = Verdict>) -> Verdict {
     let rank = |v: &Verdict| match v {
@@ -378,8 +395,14 @@ pub struct Decided {
 impl Claim {
     /// The verdict of polab's `groups` on this claim.
     pub fn decide(&self, groups: &[Measured]) -> Decided {
-        if self.tolerance < 0.0 || (self.tolerance != 0.0 && self.alike.is_empty()) {
-            return no_data("`tolerance`, a fraction of at least 0, belongs to an `alike` claim");
+        let likeness = !self.alike.is_empty() || !self.growth.is_empty();
+        if self.tolerance < 0.0 || (self.tolerance != 0.0 && !likeness) {
+            return no_data(
+                "`tolerance`, a fraction of at least 0, belongs to an `alike` or `growth` claim",
+            );
+        }
+        if self.growth.is_empty() != self.ratio.is_none() || self.ratio.is_some_and(|r| r <= 0.0) {
+            return no_data("a `growth` claim, and it alone, states a `ratio` above 0");
         }
         let mut named = [
             &self.increasing,
@@ -387,6 +410,7 @@ impl Claim {
             &self.highest,
             &self.lowest,
             &self.alike,
+            &self.growth,
             &self.groups,
         ]
         .into_iter()
@@ -394,7 +418,7 @@ impl Claim {
         let (Some(chain), None) = (named.next(), named.next()) else {
             return no_data(
                 "a claim names its groups in one of `increasing`, `decreasing`, `highest`, \
-                 `lowest`, `alike` and `groups`",
+                 `lowest`, `alike`, `growth` and `groups`",
             );
         };
         let mut evidence = Vec::new();
@@ -427,6 +451,19 @@ impl Claim {
                 evidence[1..]
                     .iter()
                     .map(|(_, s)| alike(first, at(s), self.tolerance)),
+            )
+        } else if let Some(ratio) = self.ratio {
+            let steps: Option<Vec<_>> = evidence
+                .windows(2)
+                .map(|w| step_ratio(at(&w[0].1), at(&w[1].1)))
+                .collect();
+            let Some(steps) = steps else {
+                return no_data("a `growth` step starts from a mean of 0");
+            };
+            weakest(
+                steps
+                    .into_iter()
+                    .map(|r| alike((ratio, 0.0), r, self.tolerance)),
             )
         } else if !self.highest.is_empty() || !self.lowest.is_empty() {
             let (first, top) = (at(&evidence[0].1), !self.highest.is_empty());
@@ -776,6 +813,45 @@ mod tests {
         least.highest = vec![by_limit(1.0)];
         assert!(
             matches!(least.decide(&groups).verdict, Verdict::NoData(why) if why.contains("one of"))
+        );
+    }
+
+    #[test]
+    fn a_growth_holds_where_each_steps_ratio_lies_within_the_tolerance_of_the_stated_one() {
+        let times = |last: (f64, f64)| {
+            [
+                group("mlp", json!(1.0), (10.0, 0.0)),
+                group("mlp", json!(20.0), (20.0, 0.0)),
+                group("mlp", json!(40.0), last),
+            ]
+        };
+        let mut doubles: Claim = claim(
+            r#"text = "the time doubles with each doubling"
+               source = "7.11"
+               metric = "test/cost"
+               growth = [{ "agent.cost_limit" = 1.0 }, { "agent.cost_limit" = 20.0 }, { "agent.cost_limit" = 40.0 }]
+               ratio = 2.0
+               tolerance = 0.25"#,
+        );
+        // Ratios 2.0 and 2.2, no spread: within 0.5 of 2.
+        assert_eq!(doubles.decide(&times((44.0, 0.0))).verdict, Verdict::Holds);
+        // 3.0 is beyond it.
+        assert_eq!(doubles.decide(&times((60.0, 0.0))).verdict, Verdict::Fails);
+        // 4 seeds of std 4 at 48: the ratio 2.4 has a standard error of 0.1 (2 / 20), so the
+        // excess of 0.4 - 0.5 lies within twice it, on the near side; at 52 (2.6) on the far.
+        assert_eq!(doubles.decide(&times((48.0, 4.0))).verdict, Verdict::Leans);
+        assert_eq!(
+            doubles.decide(&times((52.0, 4.0))).verdict,
+            Verdict::Unclear
+        );
+        // A step from a mean of 0 has no ratio; a growth needs its ratio, and only it has one.
+        doubles.growth = vec![by_limit(40.0), by_limit(1.0)];
+        assert!(
+            matches!(doubles.decide(&times((0.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("mean of 0"))
+        );
+        doubles.ratio = None;
+        assert!(
+            matches!(doubles.decide(&times((44.0, 0.0))).verdict, Verdict::NoData(why) if why.contains("`ratio`"))
         );
     }
 
