@@ -281,8 +281,8 @@ pub struct Claim {
     pub growth: Vec<Selector>,
     /// Each step's ratio of means in a `growth` claim.
     pub ratio: Option<f64>,
-    /// How far, as a fraction of the first group's mean (of `ratio` in a `growth` claim),
-    /// `alike` groups may lie from it.
+    /// How far `alike` groups may lie from the first group's mean, or a `growth` claim's step
+    /// ratios from `ratio`, as a fraction of it.
     #[serde(default)]
     pub tolerance: f64,
     /// Groups whose metric lies below `below` or above `above`.
@@ -796,7 +796,7 @@ mod tests {
                metric = "test/cost"
                highest = [{ "agent.cost_limit" = 20.0 }, { "agent.cost_limit" = 1.0 }, { "agent.cost_limit" = 40.0 }]"#,
         );
-        // Not an ordering: 0.1 and 2.0 lie in no order, both below 3.0.
+        // Not a chain: the others (0.1, then 2.0) need no order among themselves.
         assert_eq!(top.decide(&groups).verdict, Verdict::Holds);
         assert_eq!(top.decide(&groups).evidence[0].1.mean, 3.0);
         top.highest.swap(0, 2);
