@@ -227,7 +227,10 @@ fn prepare(
 
 /// `polab reproduce list`: each entry with its jobs and environment steps at every budget.
 fn list(all: &[Named]) -> anyhow::Result<()> {
-    let width = all.iter().map(|n| n.name.len()).max().unwrap_or(0);
+    let width = all
+        .iter()
+        .map(|n| n.name.len())
+        .fold("entry".len(), usize::max);
     println!(
         "{:<width$} {:>17} {:>17} {:>11}  title",
         "entry", "thesis jobs/steps", "laptop jobs/steps", "smoke jobs"
