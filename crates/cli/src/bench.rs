@@ -142,14 +142,14 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let mib = |bytes: f64| bytes / (1024.0 * 1024.0);
     let frame_bytes = (replay.frames() * obs * 4) as f64;
     let windows_bytes = (replay.len() * 2 * len * obs * 4) as f64;
-    println!(
+    outln!(
         "{} (L = {len}, H = {obs}, |A| = {action}): {} transitions, {} frames stored in {:.1} s",
         spec.id,
         replay.len(),
         replay.frames(),
         filled.as_secs_f64()
     );
-    println!(
+    outln!(
         "resident memory grew by {:.1} MiB ({:.0} bytes per transition); the frames alone are \
          {:.1} MiB; storing each transition's window and next window would take {:.1} MiB",
         mib(grown as f64),
@@ -157,7 +157,7 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         mib(frame_bytes),
         mib(windows_bytes)
     );
-    println!(
+    outln!(
         "a batch of {} windows ({} x {len} x {obs}) is cut out in {:.1} ms",
         batch.size,
         batch.size,
@@ -218,7 +218,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
         .device()
         .map_err(anyhow::Error::msg)?;
     if !args.json {
-        println!(
+        outln!(
             "{} (H = {obs}, |A| = {action}), hidden {}, batch {}, {} timed updates and {} loop \
              steps per cell; {} threads (POLAB_THREADS) for the update's losses and the fused \
              layers",
@@ -229,7 +229,7 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
             args.steps,
             polab_agents::threads()
         );
-        println!(
+        outln!(
             "{:<10} {:>4} {:>6} {:>13} {:>10} {:>10} {:>12} {:>12}",
             "encoder",
             "L",
@@ -320,9 +320,9 @@ fn agents(args: AgentsArgs) -> anyhow::Result<()> {
                             "total": total,
                         },
                     });
-                    println!("{line}");
+                    outln!("{line}");
                 } else {
-                    println!(
+                    outln!(
                         "{name:<10} {len:>4} {blocks:>6} {:>13} {:>10.1} {:>10.0} {:>12} {total:>12}",
                         if constrained { "yes" } else { "no" },
                         cell.updates_per_s,

@@ -95,9 +95,9 @@ pub fn run(command: EnvsCommand) -> anyhow::Result<()> {
         EnvsCommand::List { json } => list(&registry, json),
         EnvsCommand::Kinds => {
             for kind in registry.kinds() {
-                println!("{:<10} {}", kind.name(), kind.summary());
+                outln!("{:<10} {}", kind.name(), kind.summary());
                 for (name, value) in kind.defaults() {
-                    println!("    {name} = {value}");
+                    outln!("    {name} = {value}");
                 }
             }
             Ok(())
@@ -191,12 +191,17 @@ fn list(registry: &Registry, json: bool) -> anyhow::Result<()> {
             .iter()
             .map(|(spec, obs, act)| serde_json::json!({"spec": spec, "observation_dim": obs, "action_dim": act}))
             .collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        outln!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
-    println!(
+    outln!(
         "{:<22} {:<9} {:>4} {:>4} {:>5} {:>6}",
-        "id", "kind", "obs", "act", "L", "steps"
+        "id",
+        "kind",
+        "obs",
+        "act",
+        "L",
+        "steps"
     );
     let or_unknown = |n: Option<usize>| n.map_or("?".to_owned(), |n| n.to_string());
     for (spec, obs, act) in rows {
@@ -204,9 +209,11 @@ fn list(registry: &Registry, json: bool) -> anyhow::Result<()> {
         let steps = spec
             .max_episode_steps
             .map_or("-".to_owned(), |s| s.to_string());
-        println!(
+        outln!(
             "{:<22} {:<9} {obs:>4} {act:>4} {:>5} {steps:>6}",
-            spec.id, spec.kind, spec.seq_length
+            spec.id,
+            spec.kind,
+            spec.seq_length
         );
     }
     Ok(())
@@ -239,23 +246,30 @@ fn print_rollout(
             "cost": summary(&rows[1].1),
             "length": summary(&rows[2].1),
         });
-        println!("{out}");
+        outln!("{out}");
         return;
     }
-    println!(
+    outln!(
         "{} | {} policy | {} episodes | seed {seed} | {seconds:.2} s",
         spec.id,
         format!("{policy:?}").to_lowercase(),
         episodes.len()
     );
-    println!(
+    outln!(
         "{:<8} {:>12} {:>12} {:>12} {:>12}",
-        "", "mean", "std", "min", "max"
+        "",
+        "mean",
+        "std",
+        "min",
+        "max"
     );
     for (name, s) in rows {
-        println!(
+        outln!(
             "{name:<8} {:>12.3} {:>12.3} {:>12.3} {:>12.3}",
-            s.mean, s.std, s.min, s.max
+            s.mean,
+            s.std,
+            s.min,
+            s.max
         );
     }
 }
@@ -296,7 +310,7 @@ fn render(
             break;
         }
     }
-    println!(
+    outln!(
         "wrote {frames} frames to {} (return {ret:.3}, cost {cost:.3})",
         out.display()
     );
@@ -315,7 +329,7 @@ fn bench(registry: &Registry, ids: Vec<String>, seconds: f64) -> anyhow::Result<
     };
     // Actions are drawn beforehand so that the figure is the environment's cost alone.
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(0);
-    println!("{:<22} {:>14} {:>10}", "id", "steps/s", "ns/step");
+    outln!("{:<22} {:>14} {:>10}", "id", "steps/s", "ns/step");
     for id in ids {
         let mut env = match registry.make(&id) {
             Ok(env) => env,
@@ -341,7 +355,7 @@ fn bench(registry: &Registry, ids: Vec<String>, seconds: f64) -> anyhow::Result<
             steps += 4096;
         }
         let elapsed = started.elapsed().as_secs_f64();
-        println!(
+        outln!(
             "{id:<22} {:>14.0} {:>10.1}",
             steps as f64 / elapsed,
             elapsed * 1e9 / steps as f64

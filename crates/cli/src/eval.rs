@@ -111,11 +111,16 @@ fn evaluate(args: &EvalArgs, scratch: &Path) -> anyhow::Result<()> {
             "return": {"mean": ret.mean, "std": ret.std},
             "cost": {"mean": cost.mean, "std": cost.std},
         });
-        println!("{summary}");
+        outln!("{summary}");
     } else {
-        println!(
+        outln!(
             "{} (seed {}), {episodes} episodes: return {:.3} ± {:.3}, cost {:.3} ± {:.3}",
-            config.env, config.seed, ret.mean, ret.std, cost.mean, cost.std
+            config.env,
+            config.seed,
+            ret.mean,
+            ret.std,
+            cost.mean,
+            cost.std
         );
     }
     Ok(())

@@ -122,7 +122,7 @@ impl Selection {
         match &self.output {
             Some(path) => write_file(path, text),
             None => {
-                print!("{text}");
+                out!("{text}");
                 Ok(())
             }
         }

@@ -290,7 +290,7 @@ pub fn token(command: TokenCommand) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = database.open().await?;
         let token = polab_server::create_token(&store, role, &name).await?;
-        println!("{}", token.token.expose());
+        outln!("{}", token.token.expose());
         Ok(())
     })
 }
@@ -303,7 +303,7 @@ pub fn submit(args: SubmitArgs) -> anyhow::Result<()> {
         toml::from_str(&text).with_context(|| format!("in {}", args.file.display()))?;
     runtime()?.block_on(async {
         let experiment = args.server.client().submit(&spec).await?;
-        println!(
+        outln!(
             "experiment {} `{}`: {} jobs queued",
             experiment.id,
             experiment.name,
@@ -322,8 +322,8 @@ pub fn status(args: StatusArgs) -> anyhow::Result<()> {
             .experiment(ExperimentId(args.experiment))
             .await?;
         let j = e.jobs;
-        println!("experiment {} `{}`", e.id, e.name);
-        println!(
+        outln!("experiment {} `{}`", e.id, e.name);
+        outln!(
             "queued {}  running {}  succeeded {}  failed {}  cancelled {}  (total {})",
             j.queued,
             j.running,
@@ -341,7 +341,7 @@ pub fn health(args: HealthArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let health = args.server.client().health().await?;
         anyhow::ensure!(health.status == "ok", "the server says {}", health.status);
-        println!("ok: polab {} on {}", health.version, health.database);
+        outln!("ok: polab {} on {}", health.version, health.database);
         Ok(())
     })
 }
@@ -432,8 +432,8 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             ),
         );
         let experiment = submitter.submit(&demo_spec()).await?;
-        println!("polab demo: serving on {base}/api/ (described at {base}/api/openapi.json)");
-        println!(
+        outln!("polab demo: serving on {base}/api/ (described at {base}/api/openapi.json)");
+        outln!(
             "experiment {}: {} jobs, two workers",
             experiment.id,
             experiment.jobs.total()
@@ -444,7 +444,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         wait_for(&submitter, experiment.id, &stop).await?;
         print_results(&submitter, experiment.id).await?;
         if !args.exit_when_done {
-            println!("serving on {base}/api/ until Ctrl-C");
+            outln!("serving on {base}/api/ until Ctrl-C");
         }
         for w in workers {
             w.await??;
@@ -497,9 +497,13 @@ pub(crate) async fn wait_for(
         let e = client.experiment(experiment).await?;
         if last != Some(e.jobs) {
             let j = e.jobs;
-            println!(
+            outln!(
                 "  queued {}  running {}  succeeded {}  failed {}  cancelled {}",
-                j.queued, j.running, j.succeeded, j.failed, j.cancelled
+                j.queued,
+                j.running,
+                j.succeeded,
+                j.failed,
+                j.cancelled
             );
             last = Some(j);
         }
@@ -517,9 +521,13 @@ async fn print_results(client: &Client, experiment: ExperimentId) -> anyhow::Res
         limit: Some(1000),
         ..Default::default()
     };
-    println!(
+    outln!(
         "{:>9}  {:>10}  {:>4}  {:>10}  {:>8}  state",
-        "execution", "cost limit", "seed", "return", "cost"
+        "execution",
+        "cost limit",
+        "seed",
+        "return",
+        "cost"
     );
     for e in client.executions(&filter).await?.items {
         let last = |name: &'static str| async move {
@@ -533,7 +541,7 @@ async fn print_results(client: &Client, experiment: ExperimentId) -> anyhow::Res
                 v.to_string()
             }
         });
-        println!(
+        outln!(
             "{:>9}  {:>10}  {:>4}  {:>10}  {:>8}  {}",
             e.id,
             limit,

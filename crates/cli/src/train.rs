@@ -113,7 +113,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         None => {
             let config = resolve(&args)?;
             if args.print_config {
-                print!("{}", toml::to_string(&config)?);
+                out!("{}", toml::to_string(&config)?);
                 return Ok(());
             }
             let dir = args

@@ -147,7 +147,7 @@ pub fn run(args: UploadArgs) -> anyhow::Result<()> {
             error: end.error,
         };
         client.finish(run.job_id, &finish).await?;
-        println!(
+        outln!(
             "uploaded {} as execution {} of experiment {}: {points} points, {:?}",
             dir.display(),
             run.execution_id,

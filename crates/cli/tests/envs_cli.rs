@@ -31,6 +31,21 @@ fn list_shows_ids_with_their_sizes_and_sequence_length() {
 }
 
 #[test]
+fn output_into_a_closed_pipe_ends_quietly_with_success() {
+    // `polab envs list | head -0`: the reader is gone before polab's first line.
+    let (reader, writer) = std::io::pipe().expect("a pipe");
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_polab"))
+        .args(["envs", "list"])
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("polab runs");
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(!stderr(&out).contains("panicked"), "{}", stderr(&out));
+}
+
+#[test]
 fn rollout_prints_the_mean_and_spread_of_return_cost_and_length() {
     let out = polab(&[
         "envs",

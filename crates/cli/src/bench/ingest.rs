@@ -49,7 +49,7 @@ impl Timing {
         } else {
             String::new()
         };
-        println!(
+        outln!(
             "{database}: {what} over HTTP in {:.1} ms (median of {READS}{min})",
             self.median
         );
@@ -161,7 +161,7 @@ pub fn run(args: IngestArgs) -> anyhow::Result<()> {
         let seconds = started.elapsed().as_secs_f64();
         let total = args.points * args.workers;
         let database = store.dialect().name();
-        println!(
+        outln!(
             "{database}: {total} points from {} workers in batches of {}: {seconds:.2} s, {:.0} points/s",
             args.workers,
             args.batch,

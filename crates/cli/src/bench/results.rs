@@ -72,7 +72,7 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
             [] => {
                 let started = Instant::now();
                 load(&store, &args, &name).await?;
-                println!(
+                outln!(
                     "{database}: {} executions x {} points of {SERIES} (20 settings each) stored in {:.1} s",
                     args.executions,
                     args.points,
@@ -80,7 +80,7 @@ pub fn run(args: ResultsArgs) -> anyhow::Result<()> {
                 );
             }
             [x] if x.name == name && x.jobs.succeeded == args.executions as u64 => {
-                println!("{database}: measuring the {name} stored before");
+                outln!("{database}: measuring the {name} stored before");
             }
             _ => anyhow::bail!(
                 "the database holds other experiments: use an empty one, or one this benchmark \

@@ -112,7 +112,7 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
                 let token = polab_server::create_token(&store, Role::Submitter, "reproduce")
                     .await?
                     .token;
-                println!("an embedded server on {base}, {} workers", args.workers);
+                outln!("an embedded server on {base}, {} workers", args.workers);
                 (Client::new(&base, Some(token)), Some(store))
             }
         };
@@ -125,12 +125,12 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
         for (named, spec) in chosen.iter().zip(&specs) {
             let id = match held.iter().filter(|e| &e.spec == spec).max_by_key(|e| e.id) {
                 Some(e) => {
-                    println!("{}: reusing experiment {} `{}`", named.name, e.id, e.name);
+                    outln!("{}: reusing experiment {} `{}`", named.name, e.id, e.name);
                     e.id
                 }
                 None => {
                     let e = client.submit(spec).await?;
-                    println!(
+                    outln!(
                         "{}: experiment {} `{}`, {} jobs",
                         named.name,
                         e.id,
@@ -162,10 +162,10 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
             None => Vec::new(),
         };
         for ((named, spec), id) in chosen.iter().zip(&specs).zip(experiments) {
-            println!("{}: waiting for experiment {id}", named.name);
+            outln!("{}: waiting for experiment {id}", named.name);
             let experiment = wait_for(&client, id, &stop).await?;
             if !experiment.jobs.finished() {
-                println!(
+                outln!(
                     "stopped: experiment {id} stays on the server; run the same command to wait on"
                 );
                 break;
@@ -231,9 +231,12 @@ fn list(all: &[Named]) -> anyhow::Result<()> {
         .iter()
         .map(|n| n.name.len())
         .fold("entry".len(), usize::max);
-    println!(
+    outln!(
         "{:<width$} {:>17} {:>17} {:>11}  title",
-        "entry", "thesis jobs/steps", "laptop jobs/steps", "smoke jobs"
+        "entry",
+        "thesis jobs/steps",
+        "laptop jobs/steps",
+        "smoke jobs"
     );
     for named in all {
         let size = |budget| -> anyhow::Result<(usize, u64)> {
@@ -253,7 +256,7 @@ fn list(all: &[Named]) -> anyhow::Result<()> {
             size(Budget::Laptop)?,
             size(Budget::Smoke)?,
         );
-        println!(
+        outln!(
             "{:<width$} {:>17} {:>17} {:>11}  {}",
             named.name,
             format!("{} / {}", thesis.0, thesis.1),
@@ -273,7 +276,7 @@ fn estimate(
     budget: Budget,
     workers: usize,
 ) -> anyhow::Result<()> {
-    println!(
+    outln!(
         "budget `{}`: every cell timed here for about {} s on the CPU with {} threads \
          (POLAB_THREADS); evaluation episodes costed at the environment's limit",
         budget.as_str(),
@@ -309,15 +312,20 @@ fn estimate(
         queue.extend(seconds);
     }
     let on_workers = format!("hours on {workers}");
-    println!(
+    outln!(
         "{:<20} {:>6} {:>12} {:>6} {:>13} {:>11}",
-        "entry", "jobs", "steps", "cells", "worker-hours", on_workers
+        "entry",
+        "jobs",
+        "steps",
+        "cells",
+        "worker-hours",
+        on_workers
     );
     for (name, jobs, steps, cells, hours, wall) in &rows {
-        println!("{name:<20} {jobs:>6} {steps:>12} {cells:>6} {hours:>13.2} {wall:>11.2}");
+        outln!("{name:<20} {jobs:>6} {steps:>12} {cells:>6} {hours:>13.2} {wall:>11.2}");
     }
     let total: f64 = rows.iter().map(|r| r.4).sum();
-    println!(
+    outln!(
         "in all {total:.1} worker-hours ({} cells), {:.1} hours on {workers} workers (--workers), \
          each on a core of its own with POLAB_THREADS=1 and timed as if alone",
         timer.cells(),
@@ -455,9 +463,9 @@ async fn write_outputs(
     write("comparison.md", &report.markdown())?;
     write("comparison.csv", &report.csv())?;
     for (claim, decided) in &report.claims {
-        println!("  {}: {}", decided.verdict, claim.text);
+        outln!("  {}: {}", decided.verdict, claim.text);
     }
-    println!("{}: written to {}", named.name, dir.display());
+    outln!("{}: written to {}", named.name, dir.display());
     Ok(())
 }
 
