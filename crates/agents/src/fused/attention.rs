@@ -1,11 +1,12 @@
 //! Wide attention fused: per row and head, the scores, their softmax and the weighted values
-//! in one pass over a block of weights that stays in cache; pieces of rows on every core.
-//! Every loop runs along the window's queries, in vector lanes.
+//! computed a stripe of queries at a time, in vector lanes, with the stripe's scores in cache;
+//! pieces of rows on every core.
 //!
-//! The weights are never kept whole: at long windows they are the bulk of the layer's memory
+//! The weights are never kept: at long windows they are the bulk of the layer's memory
 //! (`B C L^2` floats), and writing them out, faulting their pages in and reading them back
 //! cost more than computing them twice. The forward keeps each query's softmax maximum and
-//! normaliser; the backward recomputes each block of weights from those, bit for bit.
+//! normaliser, and its output; the backward recomputes each key's weights from those, bit for
+//! bit, one key at a time.
 
 use pulp::{Simd, WithSimd};
 
@@ -13,7 +14,7 @@ use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 
-use super::simd::{dot, exp_nonpositive, flush_vanished, vectorized_along};
+use super::simd::{dot, exp_nonpositive, vectorized_along};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
 /// The attention of [`FusedOps::wide_attention`] over every row, and the tapes of its pieces
@@ -40,8 +41,14 @@ pub(super) fn attention_forward(
                 stats: keep.then_some(&mut stats[..]),
             },
         );
-        let tape = keep.then(|| AttentionTape { qkv, stats, heads });
-        (tensor(out, [rows, len, heads * dim]), tape)
+        let out = tensor(out, [rows, len, heads * dim]);
+        let tape = keep.then(|| AttentionTape {
+            qkv,
+            out: out.clone(),
+            stats,
+            heads,
+        });
+        (out, tape)
     });
     let (outs, tapes): (Vec<_>, Vec<_>) = pieces.into_iter().unzip();
     (
@@ -61,6 +68,7 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
             len,
             AttentionRowsBackward {
                 qkv: &values(&tape.qkv),
+                out: &values(&tape.out),
                 stats: &tape.stats,
                 dout: &values(&grad.narrow(0, start, rows)),
                 len,
@@ -79,6 +87,8 @@ pub(super) fn attention_backward(tapes: &[AttentionTape], grad: &FlexTensor) -> 
 pub(super) struct AttentionTape {
     /// `[rows, L, 3 C H]`.
     qkv: FlexTensor,
+    /// The forward's output, `[rows, L, C H]`.
+    out: FlexTensor,
     /// Per row, head and query: the maximum score, then the reciprocal of the softmax's
     /// normaliser; `[rows C, 2, L]`.
     stats: Vec<f32>,
@@ -147,26 +157,11 @@ fn combine_stripes<const S: usize>(
     j
 }
 
-/// One block's scores, key by query (`L x L`): `block[s] = scale k_s . q` for the queries
-/// gathered `[H, L]`, the keys `H` wide at the start of every `width` of `keys`; `scaled` is
-/// scratch, a key wide.
-#[inline(always)]
-fn scores(block: &mut [f32], keys: &[f32], width: usize, queries: &[f32], scaled: &mut [f32]) {
-    let dim = scaled.len();
-    let scale = 1.0 / (dim as f32).sqrt();
-    let len = queries.len() / dim;
-    for (s, column) in block.chunks_exact_mut(len).enumerate() {
-        for (c, k) in scaled.iter_mut().zip(&keys[s * width..][..dim]) {
-            *c = k * scale;
-        }
-        combine(column, scaled, queries);
-    }
-}
-
-/// The forward of [`FusedOps::wide_attention`] for a piece of rows. Every block of weights is
-/// laid out transposed, a column of queries per key, so that each pass runs along the
-/// queries: the softmax's maxima and sums are then elementwise across columns, with no sum
-/// across lanes. (Row by row, at heads 3 wide, merging lanes took more time than multiplying.)
+/// The forward of [`FusedOps::wide_attention`] for a piece of rows, a stripe of queries at a
+/// time (their lanes side by side): a stripe's scores against every key stay in the first
+/// levels of cache, where a whole block of them (`L x L`) did not, and each stripe's softmax
+/// maxima, sums and weighted values stay in registers. The weighted values are summed before they are
+/// divided by the softmax's normaliser, once per output rather than once per weight.
 struct AttentionRows<'a> {
     qkv: &'a [f32],
     len: usize,
@@ -184,29 +179,41 @@ impl WithSimd for AttentionRows<'_> {
     fn with_simd<S: Simd>(mut self, simd: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let width = 3 * heads * dim;
-        let [mut queries, mut values, mut outs] = [(); 3].map(|_| vec![0.0; dim * len]);
-        let (mut probs, mut scaled) = (vec![0.0; len * len], vec![0.0; dim]);
+        let scale = 1.0 / (dim as f32).sqrt();
+        let (mut queries, mut outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
+        let (mut keys, mut values) = (vec![0.0; len * dim], vec![0.0; len * dim]);
         let (mut max, mut total) = (vec![0.0; len], vec![0.0; len]);
+        let mut scratch = vec![0.0; len * STRIPE];
         for block in 0..self.out.len() / (len * dim) {
             let (b, c) = (block / heads, block % heads);
             let qkv = &self.qkv[b * len * width..][..len * width];
             gather(qkv, width, c * dim, len, dim, &mut queries);
-            scores(
-                &mut probs,
-                &qkv[(heads + c) * dim..],
-                width,
-                &queries,
-                &mut scaled,
-            );
-            softmax_columns(simd, &mut probs, &mut max, &mut total);
+            for ((key, value), row) in keys
+                .chunks_exact_mut(dim)
+                .zip(values.chunks_exact_mut(dim))
+                .zip(qkv.chunks_exact(width))
+            {
+                for (k, x) in key.iter_mut().zip(&row[(heads + c) * dim..][..dim]) {
+                    *k = x * scale;
+                }
+                value.copy_from_slice(&row[(2 * heads + c) * dim..][..dim]);
+            }
+            let mut stripe = Stripe {
+                keys: &keys,
+                values: &values,
+                queries: &queries,
+                outs: &mut outs,
+                max: &mut max,
+                total: &mut total,
+                scratch: &mut scratch,
+            };
+            let done = stripe.attend::<S, STRIPE>(simd, 0);
+            let done = stripe.attend::<S, 8>(simd, done);
+            stripe.attend::<S, 1>(simd, done);
             if let Some(stats) = &mut self.stats {
                 let (kept_max, kept_total) = stats[block * 2 * len..][..2 * len].split_at_mut(len);
                 kept_max.copy_from_slice(&max);
                 kept_total.copy_from_slice(&total);
-            }
-            gather(qkv, width, (2 * heads + c) * dim, len, dim, &mut values);
-            for (out, value) in outs.chunks_exact_mut(len).zip(values.chunks_exact(len)) {
-                combine(out, value, &probs);
             }
             let out = &mut self.out[b * len * heads * dim..][..len * heads * dim];
             scatter(&outs, heads * dim, c * dim, len, dim, out);
@@ -214,11 +221,137 @@ impl WithSimd for AttentionRows<'_> {
     }
 }
 
+/// The widest stripe of queries: one AVX-512 vector, and scores against 320 keys in 20 KB.
+const STRIPE: usize = 16;
+
+/// One block of [`AttentionRows`]: keys (scaled) and values `[L, H]`, queries and outputs
+/// `[H, L]`, the softmax's statistics per query, and room for one stripe's scores.
+struct Stripe<'a> {
+    keys: &'a [f32],
+    values: &'a [f32],
+    queries: &'a [f32],
+    outs: &'a mut [f32],
+    max: &'a mut [f32],
+    total: &'a mut [f32],
+    scratch: &'a mut [f32],
+}
+
+impl Stripe<'_> {
+    /// The stripes of `W` queries from `from` on; returns where they end.
+    #[inline(always)]
+    fn attend<S: Simd, const W: usize>(&mut self, simd: S, from: usize) -> usize {
+        let (len, dim) = (self.max.len(), self.keys.len() / self.max.len());
+        let mut j = from;
+        while j + W <= len {
+            let query = |i: usize| -> &[f32; W] {
+                self.queries[i * len + j..][..W].try_into().expect("W wide")
+            };
+            let scratch = &mut self.scratch[..len * W];
+            // The scores, key by key, and their maximum per query.
+            let mut max = [f32::NEG_INFINITY; W];
+            for (key, row) in self.keys.chunks_exact(dim).zip(scratch.chunks_exact_mut(W)) {
+                let mut score = [0.0f32; W];
+                for (i, k) in key.iter().enumerate() {
+                    for (x, q) in score.iter_mut().zip(query(i)) {
+                        *x = k.mul_add(*q, *x);
+                    }
+                }
+                row.copy_from_slice(&score);
+                max_lanes(simd, &mut max, &score);
+            }
+            // Their exponentials, and the sum per query.
+            let mut total = [0.0f32; W];
+            for row in scratch.chunks_exact_mut(W) {
+                for ((x, m), t) in row.iter_mut().zip(&max).zip(total.iter_mut()) {
+                    *x = weight(*x, *m);
+                    *t += *x;
+                }
+            }
+            let inverse = total.map(|t| 1.0 / t);
+            // The values weighted by them, four units at a time so that four chains of sums
+            // are in flight (then two, then one).
+            let mut unit = 0;
+            while unit + 4 <= dim {
+                self.weighted::<W, 4>(unit, j, &inverse);
+                unit += 4;
+            }
+            if unit + 2 <= dim {
+                self.weighted::<W, 2>(unit, j, &inverse);
+                unit += 2;
+            }
+            if unit < dim {
+                self.weighted::<W, 1>(unit, j, &inverse);
+            }
+            self.max[j..j + W].copy_from_slice(&max);
+            self.total[j..j + W].copy_from_slice(&inverse);
+            j += W;
+        }
+        j
+    }
+
+    /// Outputs `unit..unit + U` of the stripe of `W` queries at `j`, from the weights in the
+    /// scratch and the reciprocals of their sums.
+    #[inline(always)]
+    fn weighted<const W: usize, const U: usize>(
+        &mut self,
+        unit: usize,
+        j: usize,
+        inverse: &[f32; W],
+    ) {
+        let (len, dim) = (self.max.len(), self.keys.len() / self.max.len());
+        let mut sums = [[0.0f32; W]; U];
+        for (row, value) in self.scratch[..len * W]
+            .chunks_exact(W)
+            .zip(self.values.chunks_exact(dim))
+        {
+            for (sum, v) in sums.iter_mut().zip(&value[unit..unit + U]) {
+                for (s, w) in sum.iter_mut().zip(row) {
+                    *s = v.mul_add(*w, *s);
+                }
+            }
+        }
+        for (u, sum) in sums.iter().enumerate() {
+            let out = &mut self.outs[(unit + u) * len + j..][..W];
+            for ((o, s), t) in out.iter_mut().zip(sum).zip(inverse) {
+                *o = s * t;
+            }
+        }
+    }
+}
+
+/// The softmax's weight of a score before it is divided by the sum: `e^(x - max)`, zero where
+/// it has vanished.
+#[inline(always)]
+fn weight(score: f32, max: f32) -> f32 {
+    exp_nonpositive(score - max)
+}
+
+/// `max = max(max, x)` lane by lane, in the vector instruction: `f32::max`'s NaN handling
+/// kept the lanes scalar, and a plain comparison compiled to a store masked by it, many
+/// cycles on AMD's cores.
+#[inline(always)]
+fn max_lanes<S: Simd>(simd: S, max: &mut [f32], x: &[f32]) {
+    let (max_lanes, max_tail) = S::as_mut_simd_f32s(max);
+    let (x_lanes, x_tail) = S::as_simd_f32s(x);
+    for (m, x) in max_lanes.iter_mut().zip(x_lanes) {
+        *m = simd.max_f32s(*m, *x);
+    }
+    for (m, x) in max_tail.iter_mut().zip(x_tail) {
+        if *x > *m {
+            *m = *x;
+        }
+    }
+}
+
 /// The backward of [`AttentionRows`]: with `P` a row of weights and `dP = dO V^T` its
 /// gradient, the scores' gradient is `P (dP - P . dP)`, and those of q, k and v follow by the
-/// rule of each product. Like the forward, it runs along the queries.
+/// rule of each product. `P . dP` is `dO . O` per query, from the forward's output, so that
+/// one pass over the keys does the rest: a key's column of weights and of their gradient is
+/// computed, used and dropped while it is in the first-level cache. Like the forward, it runs
+/// along the queries.
 struct AttentionRowsBackward<'a> {
     qkv: &'a [f32],
+    out: &'a [f32],
     stats: &'a [f32],
     dout: &'a [f32],
     len: usize,
@@ -234,100 +367,59 @@ impl WithSimd for AttentionRowsBackward<'_> {
     fn with_simd<S: Simd>(self, _: S) {
         let (len, heads, dim) = (self.len, self.heads, self.dim);
         let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
-        let [mut queries, mut keys, mut d_outs, mut d_queries] =
+        let [mut queries, mut outs, mut d_outs, mut d_queries] =
             [(); 4].map(|_| vec![0.0; dim * len]);
-        let (mut probs, mut d_scores) = (vec![0.0; len * len], vec![0.0; len * len]);
-        let (mut mean, mut scaled) = (vec![0.0; len], vec![0.0; dim]);
+        let [mut weights, mut d_weights, mut mean] = [(); 3].map(|_| vec![0.0; len]);
+        let mut scaled = vec![0.0; dim];
         for (block, stats) in self.stats.chunks_exact(2 * len).enumerate() {
             let (b, c) = (block / heads, block % heads);
             let qkv = &self.qkv[b * len * width..][..len * width];
+            let out = &self.out[b * len * heads * dim..][..len * heads * dim];
             let dout = &self.dout[b * len * heads * dim..][..len * heads * dim];
             let dqkv = &mut self.dqkv[b * len * width..][..len * width];
             gather(qkv, width, c * dim, len, dim, &mut queries);
-            gather(qkv, width, (heads + c) * dim, len, dim, &mut keys);
+            gather(out, heads * dim, c * dim, len, dim, &mut outs);
             gather(dout, heads * dim, c * dim, len, dim, &mut d_outs);
-            // The forward's weights again, by the same operations in the same order.
-            scores(
-                &mut probs,
-                &qkv[(heads + c) * dim..],
-                width,
-                &queries,
-                &mut scaled,
-            );
-            let (max, total) = stats.split_at(len);
-            for column in probs.chunks_exact_mut(len) {
-                for ((x, m), t) in column.iter_mut().zip(max).zip(total) {
-                    *x = flush_vanished(exp_nonpositive(*x - m) * t);
-                }
-            }
-            // dP, dV, and P . dP per query.
             mean.fill(0.0);
-            let columns = probs.chunks_exact(len).zip(d_scores.chunks_exact_mut(len));
-            for (s, (column, d_column)) in columns.enumerate() {
-                let value = &qkv[s * width + (2 * heads + c) * dim..][..dim];
-                combine(d_column, value, &d_outs);
-                let d_value = &mut dqkv[s * width + (2 * heads + c) * dim..][..dim];
-                for (dv, d_out) in d_value.iter_mut().zip(d_outs.chunks_exact(len)) {
-                    *dv = dot(column, d_out);
-                }
-                for ((m, p), d) in mean.iter_mut().zip(column).zip(&*d_column) {
-                    *m = p.mul_add(*d, *m);
+            for (o, d) in outs.chunks_exact(len).zip(d_outs.chunks_exact(len)) {
+                for ((m, o), d) in mean.iter_mut().zip(o).zip(d) {
+                    *m = o.mul_add(*d, *m);
                 }
             }
-            // dS in place of dP, then dK and dQ.
-            let columns = probs.chunks_exact(len).zip(d_scores.chunks_exact_mut(len));
-            for (s, (column, d_column)) in columns.enumerate() {
-                for ((ds, p), m) in d_column.iter_mut().zip(column).zip(&mean) {
+            d_queries.fill(0.0);
+            let (max, total) = stats.split_at(len);
+            for (s, row) in qkv.chunks_exact(width).enumerate() {
+                let key = &row[(heads + c) * dim..][..dim];
+                let value = &row[(2 * heads + c) * dim..][..dim];
+                // The forward's weights again, by the same operations in the same order.
+                for (k, x) in scaled.iter_mut().zip(key) {
+                    *k = x * scale;
+                }
+                combine(&mut weights, &scaled, &queries);
+                for ((x, m), t) in weights.iter_mut().zip(max).zip(total) {
+                    *x = weight(*x, *m) * t;
+                }
+                // dP, then dV; dS in place of dP, then dK and dQ.
+                combine(&mut d_weights, value, &d_outs);
+                let d_row = &mut dqkv[s * width..][..width];
+                let d_value = &mut d_row[(2 * heads + c) * dim..][..dim];
+                for (dv, d_out) in d_value.iter_mut().zip(d_outs.chunks_exact(len)) {
+                    *dv = dot(&weights, d_out);
+                }
+                for ((ds, p), m) in d_weights.iter_mut().zip(&weights).zip(&mean) {
                     *ds = p * (*ds - m) * scale;
                 }
-                let d_key = &mut dqkv[s * width + (heads + c) * dim..][..dim];
+                let d_key = &mut d_row[(heads + c) * dim..][..dim];
                 for (dk, query) in d_key.iter_mut().zip(queries.chunks_exact(len)) {
-                    *dk = dot(d_column, query);
+                    *dk = dot(&d_weights, query);
+                }
+                for (d_query, k) in d_queries.chunks_exact_mut(len).zip(key) {
+                    for (dq, ds) in d_query.iter_mut().zip(&d_weights) {
+                        *dq = k.mul_add(*ds, *dq);
+                    }
                 }
             }
-            for (d_query, key) in d_queries.chunks_exact_mut(len).zip(keys.chunks_exact(len)) {
-                combine(d_query, key, &d_scores);
-            }
             scatter(&d_queries, width, c * dim, len, dim, dqkv);
-        }
-    }
-}
-
-/// The softmax of every row of a block kept transposed (`[L keys, L queries]`), in place,
-/// through [`exp_nonpositive`]; leaves each query's maximum score in `max` and the reciprocal
-/// of its sum of exponentials in `total`.
-#[inline(always)]
-fn softmax_columns<S: Simd>(simd: S, block: &mut [f32], max: &mut [f32], total: &mut [f32]) {
-    let len = max.len();
-    max.fill(f32::NEG_INFINITY);
-    for column in block.chunks_exact(len) {
-        // The vector instruction spelled out: `f32::max`'s NaN handling kept the lanes scalar,
-        // and a plain comparison compiled to a store masked by it, many cycles on AMD's cores.
-        let (max_lanes, max_tail) = S::as_mut_simd_f32s(max);
-        let (column_lanes, column_tail) = S::as_simd_f32s(column);
-        for (m, x) in max_lanes.iter_mut().zip(column_lanes) {
-            *m = simd.max_f32s(*m, *x);
-        }
-        for (m, x) in max_tail.iter_mut().zip(column_tail) {
-            if *x > *m {
-                *m = *x;
-            }
-        }
-    }
-    total.fill(0.0);
-    for column in block.chunks_exact_mut(len) {
-        for ((x, m), t) in column.iter_mut().zip(&*max).zip(total.iter_mut()) {
-            *x = exp_nonpositive(*x - m);
-            *t += *x;
-        }
-    }
-    for t in total.iter_mut() {
-        *t = 1.0 / *t;
-    }
-    // Weights that have vanished are zero, so that neither pass multiplies subnormals.
-    for column in block.chunks_exact_mut(len) {
-        for (x, t) in column.iter_mut().zip(&*total) {
-            *x = flush_vanished(*x * t);
         }
     }
 }
@@ -368,6 +460,7 @@ mod tests {
         let mut dqkv = vec![0.0; qkv.len()];
         let kernel = AttentionRowsBackward {
             qkv: &qkv,
+            out: &out,
             stats: &stats,
             dout: &dout,
             len,

@@ -58,14 +58,13 @@ pub fn exp(x: f32) -> f32 {
 /// [`exp`]: `2^y` for `y = x log2 e`, whose split into `k = round(y)` and `f = y - k` is
 /// exact (where `e^x`'s needs two steps), and a degree-5 polynomial for `2^f` (|f| <= 1/2,
 /// fitted here for relative error, within 3e-7). Weights are normalised, so what `y`'s
-/// rounding costs the smallest is far below what they weigh. Below `2^-125` it stays at
-/// about `2^-125`, a weight that has vanished, never subnormal; NaN stays NaN.
+/// rounding costs the smallest is far below what they weigh. Below `2^-100` it is zero, a
+/// weight that has vanished (under [`VANISHED`]), so that no product with it is subnormal;
+/// NaN stays NaN.
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const SHIFT: f32 = 12_582_912.0;
     let y = x * std::f32::consts::LOG2_E;
-    // A comparison, not `f32::max`, so that NaN passes (and the lanes stay vectors).
-    let y = if y < -125.0 { -125.0 } else { y };
     let shifted = y + SHIFT;
     let k = shifted - SHIFT;
     let f = y - k;
@@ -78,7 +77,13 @@ pub fn exp_nonpositive(x: f32) -> f32 {
         .to_bits()
         .wrapping_sub(SHIFT.to_bits())
         .wrapping_add(127);
-    p * f32::from_bits(biased << 23)
+    // Far below, `k`'s bits are garbage and so is the product; the selection drops it, one
+    // comparison where a clamp of `y` and a flush of the result took two.
+    if y < -100.0 {
+        0.0
+    } else {
+        p * f32::from_bits(biased << 23)
+    }
 }
 
 /// The logistic function through [`exp`].
@@ -221,8 +226,10 @@ mod tests {
             );
         }
         assert_eq!(exp_nonpositive(0.0), 1.0);
-        let floor = exp_nonpositive(-1000.0);
-        assert!(floor.is_normal() && floor < 1e-37, "{floor}");
+        for vanished in [-69.4, -1000.0, f32::MIN, f32::NEG_INFINITY] {
+            assert_eq!(exp_nonpositive(vanished), 0.0, "e^{vanished} has vanished");
+        }
+        assert!(exp_nonpositive(-69.0).is_normal());
         assert!(exp_nonpositive(f32::NAN).is_nan());
         for tiny in [1e-31, -1e-36, f32::MIN_POSITIVE / 4.0] {
             assert_eq!(flush_vanished(tiny), 0.0, "{tiny} has vanished");
