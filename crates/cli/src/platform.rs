@@ -224,7 +224,7 @@ pub(crate) fn stop_signal() -> watch::Receiver<bool> {
         }
         #[cfg(not(unix))]
         let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("stopping: jobs checkpoint and go back to the queue");
+        tracing::info!("stopping: runs checkpoint, and jobs go back to the queue");
         let _ = tx.send(true);
     });
     rx

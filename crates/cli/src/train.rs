@@ -1,12 +1,14 @@
 //! `polab train`: one agent, one machine, a progress bar and files.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use polab_agents::events::{Event, Phase};
-use polab_agents::{Backend, EncoderKind, FileSink, Sink, TrainConfig, Trainer};
+use polab_agents::{Backend, EncoderKind, FileSink, RunEnd, Sink, TrainConfig, Trainer};
 use polab_envs::Registry;
 
 /// Train one agent.
@@ -141,17 +143,44 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         counts.cost_critics,
         dir.display()
     );
+    let _listening = stop_on_signal(trainer.stop_handle())?;
     let mut files = FileSink::open(&dir)?;
     let mut terminal = Terminal::new(trainer.config().steps, trainer.step());
     let mut sinks = polab_agents::events::Tee(vec![&mut files, &mut terminal]);
     let result = trainer.run(&mut sinks);
     terminal.bar.finish_and_clear();
-    result.map(|_| ()).with_context(|| {
+    let end = result.with_context(|| {
         format!(
             "training stopped; the last checkpoint in {} is kept",
             dir.display()
         )
-    })
+    })?;
+    if end == RunEnd::Stopped {
+        bail!(
+            "stopped by a signal at step {}, checkpointed there: continue with \
+             `polab train --resume {}`",
+            trainer.step(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Sets `stop` at the first SIGTERM or SIGINT (a preempted VM's notice, Ctrl-C), so that the
+/// run checkpoints at its next step and `--resume` loses nothing, where the epoch's checkpoint
+/// could be an hour old. The returned runtime listens while it lives.
+fn stop_on_signal(stop: Arc<AtomicBool>) -> anyhow::Result<tokio::runtime::Runtime> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let mut signalled = runtime.block_on(async { crate::platform::stop_signal() });
+    runtime.spawn(async move {
+        if signalled.wait_for(|stopped| *stopped).await.is_ok() {
+            stop.store(true, Ordering::Relaxed);
+        }
+    });
+    Ok(runtime)
 }
 
 /// The progress bar, and one line per epoch and at the end.

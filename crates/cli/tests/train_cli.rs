@@ -155,6 +155,92 @@ fn a_run_on_one_thread_equals_the_run_on_several() {
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
+/// The steps of the `event` events in a run's `events.jsonl`, in order.
+fn event_steps(dir: &Path, event: &str) -> Vec<u64> {
+    let text = std::fs::read_to_string(dir.join("events.jsonl")).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|e| e["event"] == event)
+        .filter_map(|e| e["step"].as_u64())
+        .collect()
+}
+
+/// `polab train ARGS`, left to run until `episodes.csv` in `out` has `rows` rows, then sent
+/// SIGTERM; its output once it has exited.
+fn terminated_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize) -> Output {
+    let child = Command::new(env!("CARGO_BIN_EXE_polab"))
+        .args(args)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("polab runs");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while episodes_in(out) < rows {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{rows} episodes in 2 min"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let pid = child.id().to_string();
+    let sent = Command::new("kill").args(["-TERM", &pid]).status();
+    assert!(sent.expect("kill runs").success(), "SIGTERM to {pid}");
+    child.wait_with_output().expect("polab exits")
+}
+
+#[test]
+fn sigterm_checkpoints_the_run_where_it_stands_and_resume_goes_on_from_there() {
+    // One epoch longer than the test waits: without the signal's checkpoint there is none.
+    let dir = scratch("sigterm");
+    let text = "env = \"POPendulum-v0\"\nsteps = 1000000\nepoch_length = 1000000\n\
+                pretrain_steps = 30\n[env_params]\nmax_episode_steps = 20\n[agent]\n\
+                batch_size = 8\n[agent.encoder]\nkind = \"mlp\"\nhidden = 8\nlayers = 1\n";
+    let config = config_file(&dir, "long.toml", text);
+    let out = dir.join("run");
+    let first = terminated_after(
+        &[
+            "train".as_ref(),
+            "--config".as_ref(),
+            config.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ],
+        &out,
+        4,
+    );
+    let err = stderr(&first);
+    assert_eq!(first.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("stopped by a signal at step") && err.contains("--resume"),
+        "{err}"
+    );
+    let stopped = event_steps(&out, "checkpoint");
+    assert_eq!(stopped.len(), 1, "one checkpoint, the signal's");
+    assert!(stopped[0] >= 60, "three episodes of 20 steps: {stopped:?}");
+    assert!(err.contains(&format!("at step {}", stopped[0])), "{err}");
+    assert!(out.join("checkpoint").join("actor.bpk").exists());
+
+    // Resumed, it starts where the signal stopped it, and stops again further on.
+    let second = terminated_after(
+        &["train".as_ref(), "--resume".as_ref(), out.as_os_str()],
+        &out,
+        episodes_in(&out) + 3,
+    );
+    assert_eq!(second.status.code(), Some(1), "{}", stderr(&second));
+    assert_eq!(event_steps(&out, "started"), [0, stopped[0]]);
+    let checkpoints = event_steps(&out, "checkpoint");
+    assert!(
+        checkpoints.len() == 2 && checkpoints[1] > checkpoints[0],
+        "{checkpoints:?}"
+    );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+/// The rows of `episodes.csv` in `dir`, its header among them.
+fn episodes_in(dir: &Path) -> usize {
+    let text = std::fs::read_to_string(dir.join("episodes.csv")).unwrap_or_default();
+    text.lines().count()
+}
+
 #[test]
 fn bad_settings_are_clear_errors() {
     let dir = scratch("bad");
