@@ -440,3 +440,36 @@ fn train_and_bench_run_on_the_gpu_in_the_gpu_build() {
     );
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
+
+#[test]
+fn every_training_config_in_experiments_resolves() {
+    // The files README and docs point `polab train --config` at: a setting renamed or an
+    // environment gone would otherwise surface only in someone's long run.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
+    let mut configs: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .expect("experiments/")
+        .map(|entry| entry.expect("entry").path())
+        .filter(|path| path.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    configs.sort();
+    assert!(configs.len() >= 5, "{configs:?}");
+    for config in &configs {
+        let out = polab(&[
+            "train",
+            "--config",
+            config.to_str().expect("utf-8"),
+            "--print-config",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            config.display(),
+            stderr(&out)
+        );
+        let file: toml::Table =
+            toml::from_str(&std::fs::read_to_string(config).expect("read")).expect("valid TOML");
+        let printed: toml::Table =
+            toml::from_str(&String::from_utf8_lossy(&out.stdout)).expect("valid TOML");
+        assert_eq!(printed["env"], file["env"], "{}", config.display());
+    }
+}
