@@ -35,6 +35,7 @@ mod eval;
 mod export;
 mod platform;
 mod reproduce;
+mod signal;
 mod train;
 mod upload;
 

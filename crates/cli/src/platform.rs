@@ -15,6 +15,7 @@ use serde_json::json;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
+use crate::signal::stop_signal;
 use crate::train::BackendArg;
 
 /// Where the server is, and the token to use.
@@ -204,30 +205,6 @@ pub(crate) fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .try_init()
         .ok();
     Ok(tokio::runtime::Runtime::new()?)
-}
-
-/// Turns true at the first SIGTERM or SIGINT. The handlers are in place when it returns (a
-/// signal that came before the spawned task first ran would otherwise kill the process).
-pub(crate) fn stop_signal() -> watch::Receiver<bool> {
-    let (tx, rx) = watch::channel(false);
-    #[cfg(unix)]
-    let [mut term, mut interrupt] = {
-        use tokio::signal::unix::{SignalKind, signal};
-        [SignalKind::terminate(), SignalKind::interrupt()]
-            .map(|kind| signal(kind).expect("a signal handler"))
-    };
-    tokio::spawn(async move {
-        #[cfg(unix)]
-        tokio::select! {
-            _ = interrupt.recv() => {}
-            _ = term.recv() => {}
-        }
-        #[cfg(not(unix))]
-        let _ = tokio::signal::ctrl_c().await;
-        tracing::info!("stopping: runs checkpoint, and jobs go back to the queue");
-        let _ = tx.send(true);
-    });
-    rx
 }
 
 fn settings(lease_seconds: f64, protect_reads: bool) -> anyhow::Result<Settings> {

@@ -174,7 +174,7 @@ fn stop_on_signal(stop: Arc<AtomicBool>) -> anyhow::Result<tokio::runtime::Runti
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let mut signalled = runtime.block_on(async { crate::platform::stop_signal() });
+    let mut signalled = runtime.block_on(async { crate::signal::stop_signal() });
     runtime.spawn(async move {
         if signalled.wait_for(|stopped| *stopped).await.is_ok() {
             stop.store(true, Ordering::Relaxed);

@@ -23,9 +23,8 @@ use tokio::sync::watch;
 use self::compare::{Report, compare_table, measured, planned, unmatched};
 use self::entry::{Budget, Named};
 use self::numbers::ThesisNumbers;
-use crate::platform::{
-    ArtifactArgs, DatabaseArgs, local_workers, runtime, start_server, stop_signal, wait_for,
-};
+use crate::platform::{ArtifactArgs, DatabaseArgs, local_workers, runtime, start_server, wait_for};
+use crate::signal::stop_signal;
 
 /// The file of the thesis's numbers, beside the entries.
 pub const NUMBERS_FILE: &str = "numbers.toml";
