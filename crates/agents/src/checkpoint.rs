@@ -1,5 +1,7 @@
 //! Checkpoints: a run's whole state in one directory, `DIR/checkpoint/`, written beside the old
-//! one and swapped in by renames, so a crash while writing leaves the previous checkpoint whole.
+//! one, synced to disk and swapped in by renames, so a crash while writing leaves the previous
+//! checkpoint whole, and a crash between the renames leaves the new one, which the next read
+//! or write moves into place (see [`current`]).
 //!
 //! Layout: `config.json` (the run's configuration), the learner's burnpack files (networks,
 //! targets, optimizer states) and `duals.json` (alpha, sigma, the update count),
@@ -20,8 +22,31 @@ use crate::experience::Replay;
 use crate::replay::ReplayBuffer;
 use crate::sac::{Sac, Safety};
 
-fn current(dir: &Path) -> PathBuf {
-    dir.join("checkpoint")
+/// The checkpoint being written, and the one it replaces while the two are swapped.
+const FRESH: &str = "checkpoint.tmp";
+const OLD: &str = "checkpoint.old";
+
+/// `dir/checkpoint`, after finishing a swap that a crash cut off between its renames: then
+/// `checkpoint` is missing and `checkpoint.old` is there, and `checkpoint.tmp` is whole (the
+/// first rename comes after it is written and synced), so it is the newest state.
+fn current(dir: &Path) -> Result<PathBuf, CheckpointError> {
+    let target = dir.join("checkpoint");
+    let (fresh, old) = (dir.join(FRESH), dir.join(OLD));
+    if !target.exists() && old.exists() {
+        let newest = if fresh.exists() { &fresh } else { &old };
+        std::fs::rename(newest, &target).map_err(|e| io("moving", newest, e))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| io("removing", &old, e))?;
+        }
+    }
+    Ok(target)
+}
+
+/// Flushes `path` (a file, or on Unix a directory's entries) to the disk, so that a checkpoint
+/// survives a machine that loses power after the process has exited.
+fn sync(path: &Path) -> Result<(), CheckpointError> {
+    let file = std::fs::File::open(path).map_err(|e| io("opening", path, e))?;
+    file.sync_all().map_err(|e| io("syncing", path, e))
 }
 
 fn io(action: &'static str, path: &Path, source: std::io::Error) -> CheckpointError {
@@ -48,8 +73,8 @@ pub(crate) fn save(
     replay: &Replay,
     progress: &impl Serialize,
 ) -> Result<(), CheckpointError> {
-    let fresh = dir.join("checkpoint.tmp");
-    let old = dir.join("checkpoint.old");
+    let target = current(dir)?;
+    let (fresh, old) = (dir.join(FRESH), dir.join(OLD));
     for stale in [&fresh, &old] {
         if stale.exists() {
             std::fs::remove_dir_all(stale).map_err(|e| io("removing", stale, e))?;
@@ -73,11 +98,17 @@ pub(crate) fn save(
         write(DEMOS, buffer(demos))?;
     }
     save_learner(sac, &fresh)?;
-    let target = current(dir);
+    for entry in std::fs::read_dir(&fresh).map_err(|e| io("listing", &fresh, e))? {
+        sync(&entry.map_err(|e| io("listing", &fresh, e))?.path())?;
+    }
+    #[cfg(unix)]
+    sync(&fresh)?;
     if target.exists() {
         std::fs::rename(&target, &old).map_err(|e| io("moving", &target, e))?;
     }
     std::fs::rename(&fresh, &target).map_err(|e| io("moving", &fresh, e))?;
+    #[cfg(unix)]
+    sync(dir)?;
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(|e| io("removing", &old, e))?;
     }
@@ -86,7 +117,7 @@ pub(crate) fn save(
 
 /// The configuration of the run checkpointed in `dir`.
 pub(crate) fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, CheckpointError> {
-    let path = current(dir).join("config.json");
+    let path = current(dir)?.join("config.json");
     let bytes = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
     serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
 }
@@ -104,7 +135,7 @@ pub(crate) fn load<P: DeserializeOwned>(
     sac: Sac,
     demos: bool,
 ) -> Result<(Sac, Buffers, P), CheckpointError> {
-    let root = current(dir);
+    let root = current(dir)?;
     let read = |name: &str| {
         let path = root.join(name);
         std::fs::read(&path).map_err(|e| io("reading", &path, e))
@@ -122,25 +153,25 @@ pub(crate) fn load<P: DeserializeOwned>(
 
 /// Where a policy's files are in `dir`: a policy's own directory (`config.json` and
 /// `actor.bpk`, what a policy artifact unpacks to), or a run's directory with a checkpoint.
-fn policy_root(dir: &Path) -> PathBuf {
-    let checkpoint = current(dir);
-    if checkpoint.join(ACTOR.file).exists() {
+fn policy_root(dir: &Path) -> Result<PathBuf, CheckpointError> {
+    let checkpoint = current(dir)?;
+    Ok(if checkpoint.join(ACTOR.file).exists() {
         checkpoint
     } else {
         dir.to_path_buf()
-    }
+    })
 }
 
 /// The configuration of the policy in `dir` (see [`policy_root`]).
 pub(crate) fn read_policy_config<C: DeserializeOwned>(dir: &Path) -> Result<C, CheckpointError> {
-    let path = policy_root(dir).join("config.json");
+    let path = policy_root(dir)?.join("config.json");
     let bytes = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
     serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
 }
 
 /// `sac` with the actor of the policy in `dir`; the rest of it untouched.
 pub(crate) fn load_actor(dir: &Path, mut sac: Sac) -> Result<Sac, CheckpointError> {
-    sac.actor = ACTOR.load(&policy_root(dir), sac.actor)?;
+    sac.actor = ACTOR.load(&policy_root(dir)?, sac.actor)?;
     Ok(sac)
 }
 

@@ -108,10 +108,39 @@ fn a_resumed_run_continues_exactly_as_if_it_had_never_stopped() {
     });
 }
 
+#[test]
+fn a_crash_between_the_checkpoints_renames_resumes_from_the_new_one() {
+    // The swap cut off after its first rename: the new checkpoint still under its temporary
+    // name, the old one moved aside (and here half removed: reading it would fail).
+    resumes_exactly_after(
+        "a swap cut off",
+        |_| {},
+        |dir| {
+            std::fs::rename(dir.join("checkpoint"), dir.join("checkpoint.tmp")).expect("rename");
+            let old = dir.join("checkpoint.old");
+            std::fs::create_dir(&old).expect("old");
+            std::fs::copy(
+                dir.join("checkpoint.tmp/config.json"),
+                old.join("config.json"),
+            )
+            .expect("copy");
+        },
+    );
+}
+
 /// A constrained run stopped at a checkpoint and resumed equals the run straight through:
 /// heuristic pre-training, changed by `tweak` (sigma's PID controller, whose integral and
 /// average are checkpointed; mixtures, whose current episode's actor and buffers are).
 fn resumes_exactly(what: &str, tweak: impl Fn(&mut TrainConfig)) {
+    resumes_exactly_after(what, tweak, |_| {});
+}
+
+/// As [`resumes_exactly`], with `crash` done to the run's directory before it is resumed.
+fn resumes_exactly_after(
+    what: &str,
+    tweak: impl Fn(&mut TrainConfig),
+    crash: impl Fn(&std::path::Path),
+) {
     let registry = Registry::standard();
     let device = Backend::Cpu.device().expect("cpu");
     let mut config = tiny("POCanon16-v0", EncoderKind::Lstm);
@@ -139,7 +168,8 @@ fn resumes_exactly(what: &str, tweak: impl Fn(&mut TrainConfig)) {
         "{what}: {straight:?}"
     );
 
-    let dir = std::env::temp_dir().join(format!("polab-resume-{}", std::process::id()));
+    let name = what.replace(' ', "-");
+    let dir = std::env::temp_dir().join(format!("polab-resume-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("dir");
     // Stop after the second epoch's checkpoint, as a killed process would.
@@ -156,7 +186,9 @@ fn resumes_exactly(what: &str, tweak: impl Fn(&mut TrainConfig)) {
         serde_json::from_slice(&std::fs::read(&config_path).expect("read")).expect("json");
     saved.steps = 240;
     std::fs::write(&config_path, serde_json::to_vec(&saved).expect("json")).expect("write");
+    crash(&dir);
     let mut resumed = Trainer::resume(&dir, &registry, &device).expect("resume");
+    assert!(!dir.join("checkpoint.old").exists(), "{what}");
     let mut rest = VecSink::default();
     resumed.run(&mut rest).expect("second half");
 
