@@ -571,10 +571,15 @@ impl Trainer {
         let mut epoch_clock = Instant::now();
         let dim = self.env.action_space().dim();
         let mut action = vec![0.0; dim];
+        // The step of this run's last checkpoint: a stop asked for during an epoch's
+        // evaluation is seen after that epoch's checkpoint, which need not be written twice.
+        let mut checkpointed = None;
         while self.progress.step < self.config.steps {
             if self.stop.load(Ordering::Relaxed) {
-                self.progress.wall_time = wall(&started);
-                self.checkpoint(sink)?;
+                if checkpointed != Some(self.progress.step) {
+                    self.progress.wall_time = wall(&started);
+                    self.checkpoint(sink)?;
+                }
                 return Ok(RunEnd::Stopped);
             }
             let pretraining = self.progress.step < self.config.pretrain_steps;
@@ -659,6 +664,7 @@ impl Trainer {
                 sink.emit(&Event::Epoch(epoch))?;
                 self.progress.wall_time = wall(&started);
                 self.checkpoint(sink)?;
+                checkpointed = Some(self.progress.step);
                 epoch_clock = Instant::now();
             }
         }

@@ -245,8 +245,14 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         let mut settings = settings(args.lease_seconds, args.protect_reads)?;
         settings.keep_artifacts = args.artifacts.keep_artifacts;
         let artifacts_url = artifacts.url().to_owned();
-        let (addr, task) =
-            start_server(store.clone(), artifacts, args.bind, settings, stop_signal()).await?;
+        let (addr, task) = start_server(
+            store.clone(),
+            artifacts,
+            args.bind,
+            settings,
+            stop_signal()?,
+        )
+        .await?;
         tracing::info!(
             database = store.dialect().name(),
             artifacts = %artifacts_url,
@@ -360,7 +366,7 @@ pub fn work(args: WorkArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let config = worker_config(&args)?;
         tracing::info!(server = %config.server, version = polab_runner::VERSION, "worker starts");
-        let summary = polab_runner::work(config, stop_signal()).await?;
+        let summary = polab_runner::work(config, stop_signal()?).await?;
         tracing::info!(?summary, "worker stops");
         Ok(())
     })
@@ -388,7 +394,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let store = args.database.open().await?;
         let artifacts = args.artifacts.open(&args.database).await?;
-        let stop = stop_signal();
+        let stop = stop_signal()?;
         // The server stops last, once the workers have handed their jobs back through it.
         let (server_done, server_stop) = watch::channel(false);
         let (addr, server) = start_server(

@@ -168,16 +168,20 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
 
 /// Sets `stop` at the first SIGTERM or SIGINT (a preempted VM's notice, Ctrl-C), so that the
 /// run checkpoints at its next step and `--resume` loses nothing, where the epoch's checkpoint
-/// could be an hour old. The returned runtime listens while it lives.
+/// could be long past. The returned runtime listens while it lives.
 fn stop_on_signal(stop: Arc<AtomicBool>) -> anyhow::Result<tokio::runtime::Runtime> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let mut signalled = runtime.block_on(async { crate::signal::stop_signal() });
+    let mut signalled = runtime.block_on(async { crate::signal::stop_signal() })?;
     runtime.spawn(async move {
         if signalled.wait_for(|stopped| *stopped).await.is_ok() {
             stop.store(true, Ordering::Relaxed);
+            eprintln!(
+                "\nstopping: the run checkpoints after this step (an evaluation under way \
+                 finishes first); a second Ctrl-C or SIGTERM ends it at once"
+            );
         }
     });
     Ok(runtime)

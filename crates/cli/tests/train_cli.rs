@@ -168,6 +168,11 @@ fn event_steps(dir: &Path, event: &str) -> Vec<u64> {
 /// `polab train ARGS`, left to run until `episodes.csv` in `out` has `rows` rows, then sent
 /// SIGTERM; its output once it has exited.
 fn terminated_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize) -> Output {
+    signalled_after(args, out, rows, 1)
+}
+
+/// As [`terminated_after`], with `signals` SIGTERMs a second apart.
+fn signalled_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize, signals: usize) -> Output {
     let child = Command::new(env!("CARGO_BIN_EXE_polab"))
         .args(args)
         .stderr(std::process::Stdio::piped())
@@ -182,8 +187,13 @@ fn terminated_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize) -> Outpu
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let pid = child.id().to_string();
-    let sent = Command::new("kill").args(["-TERM", &pid]).status();
-    assert!(sent.expect("kill runs").success(), "SIGTERM to {pid}");
+    for i in 0..signals {
+        if i > 0 {
+            std::thread::sleep(std::time::Duration::from_secs(1));
+        }
+        let sent = Command::new("kill").args(["-TERM", &pid]).status();
+        assert!(sent.expect("kill runs").success(), "SIGTERM to {pid}");
+    }
     child.wait_with_output().expect("polab exits")
 }
 
@@ -232,6 +242,45 @@ fn sigterm_checkpoints_the_run_where_it_stands_and_resume_goes_on_from_there() {
         checkpoints.len() == 2 && checkpoints[1] > checkpoints[0],
         "{checkpoints:?}"
     );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn a_second_signal_ends_the_run_at_once_and_keeps_its_checkpoint() {
+    // The final evaluation takes minutes; the first signal waits for it, the second does not.
+    let dir = scratch("twice");
+    let text = "env = \"POPendulum-v0\"\nsteps = 40\nepoch_length = 40\npretrain_steps = 30\n\
+                eval_episodes = 1\nfinal_eval_episodes = 50000\n[env_params]\n\
+                max_episode_steps = 20\n[agent]\nbatch_size = 8\n[agent.encoder]\n\
+                kind = \"mlp\"\nhidden = 8\nlayers = 1\n";
+    let config = config_file(&dir, "slow-end.toml", text);
+    let out = dir.join("run");
+    // The header, two training episodes, the epoch's test episode and five of the final ones.
+    let run = signalled_after(
+        &[
+            "train".as_ref(),
+            "--config".as_ref(),
+            config.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ],
+        &out,
+        9,
+        2,
+    );
+    let err = stderr(&run);
+    assert_eq!(run.status.code(), Some(143), "128 + SIGTERM: {err}");
+    assert!(
+        err.contains("a second Ctrl-C or SIGTERM ends it at once"),
+        "{err}"
+    );
+    assert_eq!(
+        event_steps(&out, "checkpoint"),
+        [40],
+        "the last step's, once"
+    );
+    assert!(event_steps(&out, "finished").is_empty());
+    assert!(out.join("checkpoint").join("actor.bpk").exists());
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 

@@ -87,7 +87,7 @@ pub fn run(args: ReproduceArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         // Local workers stop when this process is told to, or once everything is done.
         let (done, stop) = watch::channel(false);
-        let mut signal = stop_signal();
+        let mut signal = stop_signal()?;
         let forward = done.clone();
         tokio::spawn(async move {
             if signal.wait_for(|s| *s).await.is_ok() {
