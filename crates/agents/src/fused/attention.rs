@@ -122,8 +122,8 @@ fn scatter(from: &[f32], width: usize, offset: usize, len: usize, dim: usize, ro
 /// `out = sum_r coefficients[r] rows[r]`, for rows as long as `out` laid one after another.
 /// A stripe of lanes at a time, its sums held in registers through all the rows: each output
 /// is stored once, where adding the rows one by one stored it once per row. The widest
-/// stripe keeps eight vectors of sums in flight along chains of hundreds of rows; 16 lanes
-/// are one AVX-512 vector, a whole window of 16.
+/// stripe keeps 64 sums in flight along the rows (eight AVX2 vectors, four AVX-512 ones);
+/// 16 lanes are one AVX-512 vector, a whole window of 16.
 #[inline(always)]
 fn combine(out: &mut [f32], coefficients: &[f32], rows: &[f32]) {
     let done = combine_stripes::<64>(out, coefficients, rows, 0);
@@ -159,9 +159,10 @@ fn combine_stripes<const S: usize>(
 
 /// The forward of [`FusedOps::wide_attention`] for a piece of rows, a stripe of queries at a
 /// time (their lanes side by side): a stripe's scores against every key stay in the first
-/// levels of cache, where a whole block of them (`L x L`) did not, and each stripe's softmax
-/// maxima, sums and weighted values stay in registers. The weighted values are summed before they are
-/// divided by the softmax's normaliser, once per output rather than once per weight.
+/// levels of cache, where a whole block of them (`L x L`) did not, and each stripe's
+/// softmax maxima, sums and weighted values stay in registers. The weighted values are
+/// summed before they are divided by the softmax's normaliser, once per output rather than
+/// once per weight.
 struct AttentionRows<'a> {
     qkv: &'a [f32],
     len: usize,
@@ -182,7 +183,7 @@ impl WithSimd for AttentionRows<'_> {
         let scale = 1.0 / (dim as f32).sqrt();
         let (mut queries, mut outs) = (vec![0.0; dim * len], vec![0.0; dim * len]);
         let (mut keys, mut values) = (vec![0.0; len * dim], vec![0.0; len * dim]);
-        let (mut max, mut total) = (vec![0.0; len], vec![0.0; len]);
+        let (mut max, mut inverse_total) = (vec![0.0; len], vec![0.0; len]);
         let mut scratch = vec![0.0; len * STRIPE];
         for block in 0..self.out.len() / (len * dim) {
             let (b, c) = (block / heads, block % heads);
@@ -198,22 +199,23 @@ impl WithSimd for AttentionRows<'_> {
                 }
                 value.copy_from_slice(&row[(2 * heads + c) * dim..][..dim]);
             }
-            let mut stripe = Stripe {
+            let mut one = Block {
                 keys: &keys,
                 values: &values,
                 queries: &queries,
                 outs: &mut outs,
                 max: &mut max,
-                total: &mut total,
+                inverse_total: &mut inverse_total,
                 scratch: &mut scratch,
             };
-            let done = stripe.attend::<S, STRIPE>(simd, 0);
-            let done = stripe.attend::<S, 8>(simd, done);
-            stripe.attend::<S, 1>(simd, done);
+            let done = one.attend::<S, STRIPE>(simd, 0);
+            let done = one.attend::<S, 8>(simd, done);
+            one.attend::<S, 1>(simd, done);
             if let Some(stats) = &mut self.stats {
-                let (kept_max, kept_total) = stats[block * 2 * len..][..2 * len].split_at_mut(len);
+                let (kept_max, kept_inverse) =
+                    stats[block * 2 * len..][..2 * len].split_at_mut(len);
                 kept_max.copy_from_slice(&max);
-                kept_total.copy_from_slice(&total);
+                kept_inverse.copy_from_slice(&inverse_total);
             }
             let out = &mut self.out[b * len * heads * dim..][..len * heads * dim];
             scatter(&outs, heads * dim, c * dim, len, dim, out);
@@ -221,22 +223,24 @@ impl WithSimd for AttentionRows<'_> {
     }
 }
 
-/// The widest stripe of queries: one AVX-512 vector, and scores against 320 keys in 20 KB.
+/// The widest stripe of queries: one AVX-512 vector, whose scores against every key take
+/// `64 L` bytes, within the first-level cache at windows of hundreds of frames.
 const STRIPE: usize = 16;
 
-/// One block of [`AttentionRows`]: keys (scaled) and values `[L, H]`, queries and outputs
-/// `[H, L]`, the softmax's statistics per query, and room for one stripe's scores.
-struct Stripe<'a> {
+/// One block (a row and head) of [`AttentionRows`]: keys (scaled) and values `[L, H]`,
+/// queries and outputs `[H, L]`, the softmax's statistics per query (its maximum and the
+/// reciprocal of its sum), and room for one stripe's scores.
+struct Block<'a> {
     keys: &'a [f32],
     values: &'a [f32],
     queries: &'a [f32],
     outs: &'a mut [f32],
     max: &'a mut [f32],
-    total: &'a mut [f32],
+    inverse_total: &'a mut [f32],
     scratch: &'a mut [f32],
 }
 
-impl Stripe<'_> {
+impl Block<'_> {
     /// The stripes of `W` queries from `from` on; returns where they end.
     #[inline(always)]
     fn attend<S: Simd, const W: usize>(&mut self, simd: S, from: usize) -> usize {
@@ -283,7 +287,7 @@ impl Stripe<'_> {
                 self.weighted::<W, 1>(unit, j, &inverse);
             }
             self.max[j..j + W].copy_from_slice(&max);
-            self.total[j..j + W].copy_from_slice(&inverse);
+            self.inverse_total[j..j + W].copy_from_slice(&inverse);
             j += W;
         }
         j
@@ -369,7 +373,8 @@ impl WithSimd for AttentionRowsBackward<'_> {
         let (width, scale) = (3 * heads * dim, 1.0 / (dim as f32).sqrt());
         let [mut queries, mut outs, mut d_outs, mut d_queries] =
             [(); 4].map(|_| vec![0.0; dim * len]);
-        let [mut weights, mut d_weights, mut mean] = [(); 3].map(|_| vec![0.0; len]);
+        // `delta`: `P . dP` per query, as `dO . O` (FlashAttention's D).
+        let [mut weights, mut d_weights, mut delta] = [(); 3].map(|_| vec![0.0; len]);
         let mut scaled = vec![0.0; dim];
         for (block, stats) in self.stats.chunks_exact(2 * len).enumerate() {
             let (b, c) = (block / heads, block % heads);
@@ -380,14 +385,14 @@ impl WithSimd for AttentionRowsBackward<'_> {
             gather(qkv, width, c * dim, len, dim, &mut queries);
             gather(out, heads * dim, c * dim, len, dim, &mut outs);
             gather(dout, heads * dim, c * dim, len, dim, &mut d_outs);
-            mean.fill(0.0);
+            delta.fill(0.0);
             for (o, d) in outs.chunks_exact(len).zip(d_outs.chunks_exact(len)) {
-                for ((m, o), d) in mean.iter_mut().zip(o).zip(d) {
+                for ((m, o), d) in delta.iter_mut().zip(o).zip(d) {
                     *m = o.mul_add(*d, *m);
                 }
             }
             d_queries.fill(0.0);
-            let (max, total) = stats.split_at(len);
+            let (max, inverse_total) = stats.split_at(len);
             for (s, row) in qkv.chunks_exact(width).enumerate() {
                 let key = &row[(heads + c) * dim..][..dim];
                 let value = &row[(2 * heads + c) * dim..][..dim];
@@ -396,7 +401,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
                     *k = x * scale;
                 }
                 combine(&mut weights, &scaled, &queries);
-                for ((x, m), t) in weights.iter_mut().zip(max).zip(total) {
+                for ((x, m), t) in weights.iter_mut().zip(max).zip(inverse_total) {
                     *x = weight(*x, *m) * t;
                 }
                 // dP, then dV; dS in place of dP, then dK and dQ.
@@ -406,7 +411,7 @@ impl WithSimd for AttentionRowsBackward<'_> {
                 for (dv, d_out) in d_value.iter_mut().zip(d_outs.chunks_exact(len)) {
                     *dv = dot(&weights, d_out);
                 }
-                for ((ds, p), m) in d_weights.iter_mut().zip(&weights).zip(&mean) {
+                for ((ds, p), m) in d_weights.iter_mut().zip(&weights).zip(&delta) {
                     *ds = p * (*ds - m) * scale;
                 }
                 let d_key = &mut d_row[(heads + c) * dim..][..dim];
@@ -474,11 +479,13 @@ mod tests {
 
     #[test]
     fn every_instruction_set_gives_the_scalar_codes_bits() {
-        // 16, 48 and 80 run under AVX-512 where the CPU has it, 40 (a remainder of 8) under
-        // AVX2; 80 takes every width of `combine`'s stripes.
-        for len in [16, 40, 48, 80] {
-            let scalar = attention(true, 2, len, 2, 3);
-            let vector = attention(false, 2, len, 2, 3);
+        // 16, 48 and 80 run under AVX-512 where the CPU has it, 40 and 41 under AVX2: 80 takes
+        // `combine`'s stripes of 64 and 16, 40 those of 32 and 8, and 41 leaves one query to
+        // the stripes of one and to the scalar tails; heads 5 wide take the values four units
+        // at a time, then one.
+        for (len, dim) in [(16, 3), (40, 3), (41, 5), (48, 5), (80, 3)] {
+            let scalar = attention(true, 2, len, 2, dim);
+            let vector = attention(false, 2, len, 2, dim);
             for (what, (s, v)) in ["output", "statistics", "gradient"]
                 .iter()
                 .zip(scalar.iter().zip(&vector))

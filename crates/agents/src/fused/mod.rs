@@ -198,7 +198,15 @@ fn stacked(gates: &[&GateController]) -> (Tensor<2>, Tensor<1>, Tensor<2>, Tenso
 ///
 /// # Shapes
 /// `[B, L, 3 C H] -> [B, L, C H]`
+///
+/// # Panics
+/// Where `qkv`'s width is not `3 C H` for some `H > 0` (an encoder built wrong).
 pub fn wide_attention(qkv: Tensor<3>, heads: usize) -> Tensor<3> {
+    let width = qkv.dims()[2];
+    assert!(
+        heads > 0 && width > 0 && width.is_multiple_of(3 * heads),
+        "attention's queries, keys and values are {width} wide, not 3 x {heads} heads"
+    );
     if !runs_fused(&qkv) {
         return unfused_wide_attention(qkv, heads);
     }

@@ -28,7 +28,8 @@ pub(super) fn vectorized_along<K: pulp::WithSimd>(lanes: usize, kernel: K) -> K:
 
 /// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
 /// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`), in
-/// fused multiply-adds; within 2 ulp of `expf`, saturating at `e^-87` and `e^88`.
+/// fused multiply-adds; within 3e-7 of `e^x` relatively (some 2.5 ulp), saturating at `e^-87`
+/// and `e^88`.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_359_4;
@@ -57,10 +58,11 @@ pub fn exp(x: f32) -> f32 {
 /// `e^x` for `x <= 0`, a softmax's score less its maximum, in fewer instructions than
 /// [`exp`]: `2^y` for `y = x log2 e`, whose split into `k = round(y)` and `f = y - k` is
 /// exact (where `e^x`'s needs two steps), and a degree-5 polynomial for `2^f` (|f| <= 1/2,
-/// fitted here for relative error, within 3e-7). Weights are normalised, so what `y`'s
-/// rounding costs the smallest is far below what they weigh. Below `2^-100` it is zero, a
-/// weight that has vanished (under [`VANISHED`]), so that no product with it is subnormal;
-/// NaN stays NaN.
+/// fitted here for relative error, within 3e-7; with `y`'s rounding, `e^x` within 4e-7).
+/// Weights are normalised, so what `y`'s rounding costs the smallest is far below what they
+/// weigh. Below `2^-100` it is zero, a weight that has vanished (under [`VANISHED`]), so
+/// that its products are not subnormal (those of a small weight and a small gradient may
+/// still be: they cost time, not accuracy); NaN stays NaN.
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const SHIFT: f32 = 12_582_912.0;
