@@ -1,7 +1,7 @@
 //! Checkpoints: a run's whole state in one directory, `DIR/checkpoint/`, written beside the old
 //! one, synced to disk and swapped in by renames, so a crash while writing leaves the previous
 //! checkpoint whole, and a crash between the renames leaves the new one, which the next read
-//! or write moves into place (see [`current`]).
+//! or write moves into place (see [`checkpoint_dir`]).
 //!
 //! Layout: `config.json` (the run's configuration), the learner's burnpack files (networks,
 //! targets, optimizer states) and `duals.json` (alpha, sigma, the update count),
@@ -26,10 +26,12 @@ use crate::sac::{Sac, Safety};
 const FRESH: &str = "checkpoint.tmp";
 const OLD: &str = "checkpoint.old";
 
-/// `dir/checkpoint`, after finishing a swap that a crash cut off between its renames: then
-/// `checkpoint` is missing and `checkpoint.old` is there, and `checkpoint.tmp` is whole (the
-/// first rename comes after it is written and synced), so it is the newest state.
-fn current(dir: &Path) -> Result<PathBuf, CheckpointError> {
+/// Where the checkpoint of the run in `dir` is, `dir/checkpoint` (it may not exist), after
+/// finishing a swap that a crash cut off between its renames: then `checkpoint` is missing
+/// and `checkpoint.old` is there, and `checkpoint.tmp` is whole (the first rename comes after
+/// it is written and synced), so it is the newest state. Whoever looks for a run's checkpoint
+/// looks through this.
+pub fn checkpoint_dir(dir: &Path) -> Result<PathBuf, CheckpointError> {
     let target = dir.join("checkpoint");
     let (fresh, old) = (dir.join(FRESH), dir.join(OLD));
     if !target.exists() && old.exists() {
@@ -73,7 +75,7 @@ pub(crate) fn save(
     replay: &Replay,
     progress: &impl Serialize,
 ) -> Result<(), CheckpointError> {
-    let target = current(dir)?;
+    let target = checkpoint_dir(dir)?;
     let (fresh, old) = (dir.join(FRESH), dir.join(OLD));
     for stale in [&fresh, &old] {
         if stale.exists() {
@@ -117,7 +119,7 @@ pub(crate) fn save(
 
 /// The configuration of the run checkpointed in `dir`.
 pub(crate) fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, CheckpointError> {
-    let path = current(dir)?.join("config.json");
+    let path = checkpoint_dir(dir)?.join("config.json");
     let bytes = std::fs::read(&path).map_err(|e| io("reading", &path, e))?;
     serde_json::from_slice(&bytes).map_err(|e| format("parsing", &path, e))
 }
@@ -135,7 +137,7 @@ pub(crate) fn load<P: DeserializeOwned>(
     sac: Sac,
     demos: bool,
 ) -> Result<(Sac, Buffers, P), CheckpointError> {
-    let root = current(dir)?;
+    let root = checkpoint_dir(dir)?;
     let read = |name: &str| {
         let path = root.join(name);
         std::fs::read(&path).map_err(|e| io("reading", &path, e))
@@ -154,7 +156,7 @@ pub(crate) fn load<P: DeserializeOwned>(
 /// Where a policy's files are in `dir`: a policy's own directory (`config.json` and
 /// `actor.bpk`, what a policy artifact unpacks to), or a run's directory with a checkpoint.
 fn policy_root(dir: &Path) -> Result<PathBuf, CheckpointError> {
-    let checkpoint = current(dir)?;
+    let checkpoint = checkpoint_dir(dir)?;
     Ok(if checkpoint.join(ACTOR.file).exists() {
         checkpoint
     } else {

@@ -19,6 +19,7 @@ mod target;
 pub mod train;
 
 pub use backend::{Backend, threads};
+pub use checkpoint::checkpoint_dir;
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
 pub use error::{CheckpointError, ConfigError, SacError, UpdateError};
 pub use events::{Event, FileSink, Sink, VecSink};

@@ -122,7 +122,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 .out
                 .clone()
                 .unwrap_or_else(|| Path::new("runs").join(config.run_name()));
-            if dir.join("checkpoint").exists() {
+            if polab_agents::checkpoint_dir(&dir)?.exists() {
                 bail!(
                     "{} already holds a run: continue it with --resume, or pick another --out",
                     dir.display()

@@ -206,7 +206,7 @@ fn trainer_for(
         serde_json::from_value(claim.config.clone()).map_err(|e| format!("configuration: {e}"))?;
     let registry = Registry::standard();
     let device = backend.device().map_err(|e| e.to_string())?;
-    if dir.join("checkpoint").exists()
+    if polab_agents::checkpoint_dir(dir).is_ok_and(|checkpoint| checkpoint.exists())
         && let Ok(trainer) = Trainer::resume(dir, &registry, &device)
         && trainer.config() == &config
     {

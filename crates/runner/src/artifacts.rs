@@ -178,7 +178,7 @@ pub(crate) async fn upload(
 
 /// The step of the newest checkpoint of the run in `dir`, by its event log.
 pub(crate) fn local_checkpoint_step(dir: &Path) -> Option<u64> {
-    if !dir.join(CHECKPOINT).exists() {
+    if !polab_agents::checkpoint_dir(dir).ok()?.exists() {
         return None;
     }
     let text = std::fs::read_to_string(dir.join(LOGS[0])).ok()?;
