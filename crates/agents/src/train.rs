@@ -268,6 +268,11 @@ pub(crate) struct Progress {
     pub epoch_costs: Vec<f64>,
     pub epoch_stats: Vec<UpdateStats>,
     pub epoch_start_step: u64,
+    /// The run's wall time when this epoch began, so that an epoch's steps per second count
+    /// its time before a resume too (absent from checkpoints written before it was kept:
+    /// their epochs are timed from the resume).
+    #[serde(default)]
+    pub epoch_start_wall: Option<f64>,
     /// The training episodes acted wholly by the agent, after pre-training (absent from
     /// checkpoints written before it was kept).
     #[serde(default)]
@@ -403,6 +408,7 @@ impl Trainer {
                 epoch_costs: Vec::new(),
                 epoch_stats: Vec::new(),
                 epoch_start_step: 0,
+                epoch_start_wall: Some(0.0),
                 after_pretraining: EpisodeTotals::default(),
             },
             config,
@@ -568,7 +574,7 @@ impl Trainer {
         if self.progress.step == 0 {
             self.start_episode()?;
         }
-        let mut epoch_clock = Instant::now();
+        let mut epoch_began = *self.progress.epoch_start_wall.get_or_insert(wall_before);
         let dim = self.env.action_space().dim();
         let mut action = vec![0.0; dim];
         // The step of this run's last checkpoint: a stop asked for during an epoch's
@@ -659,13 +665,14 @@ impl Trainer {
             let epoch_over =
                 (self.progress.step - self.progress.epoch_start_step) >= self.config.epoch_length;
             if epoch_over || self.progress.step == self.config.steps {
-                let epoch =
-                    self.epoch_end(wall(&started), epoch_clock.elapsed().as_secs_f64(), sink)?;
+                let now = wall(&started);
+                let epoch = self.epoch_end(now, now - epoch_began, sink)?;
                 sink.emit(&Event::Epoch(epoch))?;
                 self.progress.wall_time = wall(&started);
+                epoch_began = self.progress.wall_time;
+                self.progress.epoch_start_wall = Some(epoch_began);
                 self.checkpoint(sink)?;
                 checkpointed = Some(self.progress.step);
-                epoch_clock = Instant::now();
             }
         }
         let finals = self.evaluate(FINAL_ROUND, self.config.final_eval_episodes, sink)?;

@@ -205,7 +205,8 @@ fn resumes_exactly_after(
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
-/// Keeps the events and raises the stop flag at the first training episode's end.
+/// Keeps the events and raises the stop flag at the first training episode's end, a second
+/// after it.
 struct StopAtFirstEpisode {
     stop: Arc<AtomicBool>,
     events: Vec<Event>,
@@ -214,6 +215,7 @@ struct StopAtFirstEpisode {
 impl Sink for StopAtFirstEpisode {
     fn emit(&mut self, event: &Event) -> std::io::Result<()> {
         if matches!(event, Event::Episode(e) if e.phase == Phase::Train) {
+            std::thread::sleep(std::time::Duration::from_secs(1));
             self.stop.store(true, Ordering::Relaxed);
         }
         self.events.push(event.clone());
@@ -253,6 +255,13 @@ fn a_run_stopped_mid_epoch_checkpoints_and_resumes_exactly() {
     let mut joined = results(&sink.events);
     joined.extend(results(&rest.0));
     assert_eq!(joined, straight);
+    // The epoch's rate counts its second before the stop: it was the time since the resume.
+    let epoch = rest.0.iter().find_map(|e| match e {
+        Event::Epoch(r) => Some(r),
+        _ => None,
+    });
+    let seconds = epoch.map(|r| 80.0 / r.steps_per_second);
+    assert!(seconds.is_some_and(|s| s >= 1.0), "{seconds:?} s");
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
