@@ -171,6 +171,26 @@ fn terminated_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize) -> Outpu
     signalled_after(args, out, rows, 1)
 }
 
+/// `polab train --config` with the config `text`, into `dir/run`, sent `signals` SIGTERMs as
+/// [`signalled_after`] sends them; its output, and the run's directory.
+fn trained_until_signalled(
+    dir: &Path,
+    text: &str,
+    rows: usize,
+    signals: usize,
+) -> (Output, PathBuf) {
+    let config = config_file(dir, "run.toml", text);
+    let out = dir.join("run");
+    let args = [
+        "train".as_ref(),
+        "--config".as_ref(),
+        config.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ];
+    (signalled_after(&args, &out, rows, signals), out)
+}
+
 /// As [`terminated_after`], with `signals` SIGTERMs a second apart.
 fn signalled_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize, signals: usize) -> Output {
     let child = Command::new(env!("CARGO_BIN_EXE_polab"))
@@ -204,19 +224,7 @@ fn sigterm_checkpoints_the_run_where_it_stands_and_resume_goes_on_from_there() {
     let text = "env = \"POPendulum-v0\"\nsteps = 1000000\nepoch_length = 1000000\n\
                 pretrain_steps = 30\n[env_params]\nmax_episode_steps = 20\n[agent]\n\
                 batch_size = 8\n[agent.encoder]\nkind = \"mlp\"\nhidden = 8\nlayers = 1\n";
-    let config = config_file(&dir, "long.toml", text);
-    let out = dir.join("run");
-    let first = terminated_after(
-        &[
-            "train".as_ref(),
-            "--config".as_ref(),
-            config.as_os_str(),
-            "--out".as_ref(),
-            out.as_os_str(),
-        ],
-        &out,
-        4,
-    );
+    let (first, out) = trained_until_signalled(&dir, text, 4, 1);
     let err = stderr(&first);
     assert_eq!(first.status.code(), Some(1), "{err}");
     assert!(
@@ -253,21 +261,8 @@ fn a_second_signal_ends_the_run_at_once_and_keeps_its_checkpoint() {
                 eval_episodes = 1\nfinal_eval_episodes = 50000\n[env_params]\n\
                 max_episode_steps = 20\n[agent]\nbatch_size = 8\n[agent.encoder]\n\
                 kind = \"mlp\"\nhidden = 8\nlayers = 1\n";
-    let config = config_file(&dir, "slow-end.toml", text);
-    let out = dir.join("run");
     // The header, two training episodes, the epoch's test episode and five of the final ones.
-    let run = signalled_after(
-        &[
-            "train".as_ref(),
-            "--config".as_ref(),
-            config.as_os_str(),
-            "--out".as_ref(),
-            out.as_os_str(),
-        ],
-        &out,
-        9,
-        2,
-    );
+    let (run, out) = trained_until_signalled(&dir, text, 9, 2);
     let err = stderr(&run);
     assert_eq!(run.status.code(), Some(143), "128 + SIGTERM: {err}");
     assert!(
