@@ -214,6 +214,80 @@ impl FileSink {
     }
 }
 
+/// The run's log files, which [`FileSink`] writes and [`rewind_logs`] cuts back.
+const LOGS: [&str; 3] = ["events.jsonl", "epochs.csv", "episodes.csv"];
+
+impl Event {
+    /// The environment step it reports; none for progress and the run's end.
+    fn step(&self) -> Option<u64> {
+        match self {
+            Event::Episode(e) => Some(e.step),
+            Event::Epoch(e) => Some(e.step),
+            Event::Checkpoint { step } | Event::Started { step, .. } => Some(*step),
+            Event::Finished { .. } | Event::Progress { .. } => None,
+        }
+    }
+}
+
+/// Cuts the logs of the run in `dir` back to what they held when its checkpoint of `step`
+/// was written, and answers the events kept: what a run resumed from that checkpoint will log
+/// again (the episodes after it, a final evaluation under way) is dropped, so that the
+/// resumed run's logs hold each event once, as an uninterrupted run's do. The cut is at that
+/// checkpoint's event; a log without it (a crash between the checkpoint and its event)
+/// keeps the events up to `step`. The lines kept are kept as they were (`FileSink` writes a
+/// row of `epochs.csv` or `episodes.csv` for each epoch and episode event), and each file is
+/// replaced by a rename, so a crash here leaves a log to cut again.
+pub fn rewind_logs(dir: &Path, step: u64) -> std::io::Result<Vec<Event>> {
+    let read = |name: &str| match std::fs::read_to_string(dir.join(name)) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(String::new()),
+        text => text,
+    };
+    let text = read(LOGS[0])?;
+    // A line cut short by a crash does not parse, and is dropped.
+    let logged: Vec<(&str, Event)> = text
+        .lines()
+        .filter_map(|line| Some((line, serde_json::from_str(line).ok()?)))
+        .collect();
+    let cut = logged
+        .iter()
+        .rposition(|(_, e)| matches!(e, Event::Checkpoint { step: s } if *s == step));
+    let (mut lines, mut events) = (String::new(), Vec::new());
+    let (mut epochs, mut episodes) = (Vec::new(), Vec::new());
+    for (at, (line, event)) in logged.into_iter().enumerate() {
+        let keep = match cut {
+            Some(cut) => at <= cut,
+            None => event.step().is_some_and(|s| s <= step),
+        };
+        match &event {
+            Event::Epoch(_) => epochs.push(keep),
+            Event::Episode(_) => episodes.push(keep),
+            _ => {}
+        }
+        if keep {
+            lines.push_str(line);
+            lines.push('\n');
+            events.push(event);
+        }
+    }
+    // Each CSV's header, then the rows of the events kept.
+    let rows = |text: &str, kept: &[bool]| -> String {
+        let mut rows = text.lines();
+        let header = rows.next().map(|h| format!("{h}\n")).unwrap_or_default();
+        let kept_rows = rows.zip(kept).filter(|(_, k)| **k);
+        header + &kept_rows.map(|(r, _)| format!("{r}\n")).collect::<String>()
+    };
+    for (name, contents) in [
+        (LOGS[0], lines),
+        (LOGS[1], rows(&read(LOGS[1])?, &epochs)),
+        (LOGS[2], rows(&read(LOGS[2])?, &episodes)),
+    ] {
+        let fresh = dir.join(format!("{name}.tmp"));
+        std::fs::write(&fresh, contents)?;
+        std::fs::rename(&fresh, dir.join(name))?;
+    }
+    Ok(events)
+}
+
 /// `EpochRecord` flattened for CSV, whose rows cannot nest.
 #[derive(Serialize)]
 struct EpochRow {

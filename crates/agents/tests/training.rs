@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use polab_agents::duals::SigmaPid;
 use polab_agents::{
-    Backend, EncoderKind, MixOrder, PretrainMix, PretrainPolicy, RunEnd, Sink, TrainConfig,
-    TrainError, Trainer, VecSink,
+    Backend, EncoderKind, FileSink, MixOrder, PretrainMix, PretrainPolicy, RunEnd, Sink,
+    TrainConfig, TrainError, Trainer, VecSink, rewind_logs,
 };
 use polab_envs::{
     BoxSpace, Controller, Env, EnvSpec, Kind, Model, NativeEnv, Outcome, Params, Registry, Window,
@@ -263,6 +263,104 @@ fn a_run_stopped_mid_epoch_checkpoints_and_resumes_exactly() {
     let seconds = epoch.map(|r| 80.0 / r.steps_per_second);
     assert!(seconds.is_some_and(|s| s >= 1.0), "{seconds:?} s");
     std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+/// Picks the event at which a run crashes.
+type Crash = fn(&Event) -> bool;
+
+/// Writes every event to the run's files, then fails, as a crash would end the run, at the
+/// first event that `crash` picks.
+struct CrashAt {
+    files: FileSink,
+    crash: Crash,
+}
+
+impl Sink for CrashAt {
+    fn emit(&mut self, event: &Event) -> std::io::Result<()> {
+        self.files.emit(event)?;
+        if (self.crash)(event) {
+            return Err(std::io::Error::other("crashed"));
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn a_run_resumed_after_a_crash_logs_each_event_once() {
+    let registry = Registry::standard();
+    let device = Backend::Cpu.device().expect("cpu");
+    let config = tiny("POCanon16-v0", EncoderKind::Mlp);
+    let scratch = std::env::temp_dir().join(format!("polab-logs-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&scratch);
+    let logs = |dir: &std::path::Path| {
+        let read = |name: &str| std::fs::read_to_string(dir.join(name)).expect("log");
+        // Every column of epochs.csv but the wall time and the rate.
+        let epochs: Vec<String> = read("epochs.csv")
+            .lines()
+            .map(|row| {
+                let cells: Vec<&str> = row.split(',').collect();
+                [&cells[..3], &cells[5..]].concat().join(",")
+            })
+            .collect();
+        (
+            read("episodes.csv"),
+            epochs,
+            read("events.jsonl").lines().count(),
+        )
+    };
+    let straight = scratch.join("straight");
+    std::fs::create_dir_all(&straight).expect("dir");
+    let mut trainer =
+        Trainer::new(config.clone(), &registry, &device, Some(&straight)).expect("new");
+    trainer
+        .run(&mut FileSink::open(&straight).expect("files"))
+        .expect("run");
+    let (episodes, epochs, events) = logs(&straight);
+
+    // Epochs of 80 steps, episodes of 30: one crash two episodes past the checkpoint at step
+    // 160, one in the final evaluation, after the last checkpoint.
+    let crashes: [(&str, Crash); 2] = [
+        (
+            "mid-epoch",
+            |e| matches!(e, Event::Episode(r) if r.phase == Phase::Train && r.step > 200),
+        ),
+        (
+            "in the final evaluation",
+            |e| matches!(e, Event::Episode(r) if r.phase == Phase::Test && r.epoch == 3),
+        ),
+    ];
+    for (what, crash) in crashes {
+        let dir = scratch.join(what.replace(' ', "-"));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut first = Trainer::new(config.clone(), &registry, &device, Some(&dir)).expect("new");
+        let mut sink = CrashAt {
+            files: FileSink::open(&dir).expect("files"),
+            crash,
+        };
+        assert!(first.run(&mut sink).is_err(), "{what}");
+        drop((first, sink));
+        let mut resumed = Trainer::resume(&dir, &registry, &device).expect("resume");
+        let kept = rewind_logs(&dir, resumed.step()).expect("rewound");
+        assert_eq!(
+            kept.last(),
+            Some(&Event::Checkpoint {
+                step: resumed.step()
+            }),
+            "{what}"
+        );
+        resumed
+            .run(&mut FileSink::open(&dir).expect("files"))
+            .expect("the rest");
+        let (resumed_episodes, resumed_epochs, resumed_events) = logs(&dir);
+        assert_eq!(resumed_episodes, episodes, "{what}");
+        assert_eq!(resumed_epochs, epochs, "{what}");
+        assert_eq!(
+            resumed_events,
+            events + 1,
+            "{what}: one more start, the resumption's"
+        );
+    }
+    std::fs::remove_dir_all(&scratch).expect("cleanup");
 }
 
 #[test]

@@ -110,6 +110,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         Some(dir) => {
             let trainer = Trainer::resume(dir, &registry, &device)
                 .with_context(|| format!("resuming the run in {}", dir.display()))?;
+            // What was logged after the checkpoint is logged again as the run goes on.
+            polab_agents::rewind_logs(dir, trainer.step())
+                .with_context(|| format!("cutting the logs in {} back", dir.display()))?;
             (trainer, dir.clone())
         }
         None => {

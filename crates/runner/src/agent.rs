@@ -171,30 +171,6 @@ impl Sink for ChannelSink {
     }
 }
 
-/// The events of the job's earlier attempt on this machine, up to the checkpoint it resumes
-/// from: the new execution receives them first, so that it holds the whole run.
-fn earlier_events(dir: &Path, checkpoint_step: u64) -> Vec<Event> {
-    let Ok(text) = std::fs::read_to_string(dir.join("events.jsonl")) else {
-        return Vec::new();
-    };
-    let mut events = Vec::new();
-    for line in text.lines() {
-        let Ok(event) = serde_json::from_str::<Event>(line) else {
-            continue; // a line cut short by a crash
-        };
-        let step = match &event {
-            Event::Episode(e) => e.step,
-            Event::Epoch(e) => e.step,
-            Event::Checkpoint { step } | Event::Started { step, .. } => *step,
-            Event::Finished { .. } | Event::Progress { .. } => continue,
-        };
-        if step <= checkpoint_step {
-            events.push(event);
-        }
-    }
-    events
-}
-
 /// Builds the trainer for a claim: resumed from this machine's checkpoint of the same job and
 /// configuration when there is one, else fresh.
 fn trainer_for(
@@ -210,7 +186,10 @@ fn trainer_for(
         && let Ok(trainer) = Trainer::resume(dir, &registry, &device)
         && trainer.config() == &config
     {
-        let earlier = earlier_events(dir, trainer.step());
+        // The earlier attempt's events up to the checkpoint: the new execution receives them
+        // first, so that it holds the whole run.
+        let earlier = polab_agents::rewind_logs(dir, trainer.step())
+            .map_err(|e| format!("cutting the logs back to the checkpoint: {e}"))?;
         return Ok((trainer, earlier));
     }
     let _ = std::fs::remove_dir_all(dir);
