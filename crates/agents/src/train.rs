@@ -490,7 +490,8 @@ impl Trainer {
     }
 
     /// A flag that, once set (from any thread), makes [`Trainer::run`] checkpoint at the next
-    /// step and return [`RunEnd::Stopped`]: how a worker hands a job back when told to stop.
+    /// step (in the final evaluation: end it, the last step's checkpoint standing) and return
+    /// [`RunEnd::Stopped`]: how a worker hands a job back when told to stop.
     pub fn stop_handle(&self) -> Arc<AtomicBool> {
         self.stop.clone()
     }
@@ -675,7 +676,15 @@ impl Trainer {
                 checkpointed = Some(self.progress.step);
             }
         }
-        let finals = self.evaluate(FINAL_ROUND, self.config.final_eval_episodes, sink)?;
+        // A stop ends the final evaluation too: the checkpoint of the last step stands, and
+        // the run resumed from it evaluates again (its logs cut back to that checkpoint).
+        let mut finals = Vec::with_capacity(self.config.final_eval_episodes);
+        for i in 0..self.config.final_eval_episodes as u64 {
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(RunEnd::Stopped);
+            }
+            finals.push(self.evaluate_episode(FINAL_ROUND, i, sink)?);
+        }
         let (train_return, train_cost) = self.progress.after_pretraining.means();
         sink.emit(&Event::Finished {
             step: self.progress.step,
@@ -754,41 +763,49 @@ impl Trainer {
         episodes: usize,
         sink: &mut dyn Sink,
     ) -> Result<Vec<EpisodeRecord>, TrainError> {
+        (0..episodes as u64)
+            .map(|i| self.evaluate_episode(round, i, sink))
+            .collect()
+    }
+
+    /// The evaluation episode `i` of `round` (see [`Trainer::evaluate`]).
+    fn evaluate_episode(
+        &mut self,
+        round: u64,
+        i: u64,
+        sink: &mut dyn Sink,
+    ) -> Result<EpisodeRecord, TrainError> {
         let mut window = Window::new(self.window.len(), self.window.dim());
-        let mut records = Vec::with_capacity(episodes);
-        for i in 0..episodes as u64 {
-            let seed = derive_seed(
-                self.config.seed,
-                EVAL_EPISODES,
-                round.wrapping_mul(1 << 20) ^ i,
-            );
-            window.reset(self.eval_env.reset(Some(seed))?);
-            let (mut ret, mut cost, mut length) = (0.0, 0.0, 0);
-            loop {
-                let action = self
-                    .sac
-                    .act(window.as_slice(), 1, false, &mut self.progress.rng);
-                let step = self.eval_env.step(&action)?;
-                ret += step.reward;
-                cost += step.cost;
-                length += 1;
-                if step.done() {
-                    break;
-                }
-                window.push(step.obs);
+        let seed = derive_seed(
+            self.config.seed,
+            EVAL_EPISODES,
+            round.wrapping_mul(1 << 20) ^ i,
+        );
+        window.reset(self.eval_env.reset(Some(seed))?);
+        let (mut ret, mut cost, mut length) = (0.0, 0.0, 0);
+        loop {
+            let action = self
+                .sac
+                .act(window.as_slice(), 1, false, &mut self.progress.rng);
+            let step = self.eval_env.step(&action)?;
+            ret += step.reward;
+            cost += step.cost;
+            length += 1;
+            if step.done() {
+                break;
             }
-            let record = EpisodeRecord {
-                phase: Phase::Test,
-                epoch: self.epoch(),
-                step: self.progress.step,
-                ret,
-                cost,
-                length,
-            };
-            sink.emit(&Event::Episode(record))?;
-            records.push(record);
+            window.push(step.obs);
         }
-        Ok(records)
+        let record = EpisodeRecord {
+            phase: Phase::Test,
+            epoch: self.epoch(),
+            step: self.progress.step,
+            ret,
+            cost,
+            length,
+        };
+        sink.emit(&Event::Episode(record))?;
+        Ok(record)
     }
 }
 

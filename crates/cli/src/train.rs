@@ -182,7 +182,7 @@ fn stop_on_signal(stop: Arc<AtomicBool>) -> anyhow::Result<tokio::runtime::Runti
         if signalled.wait_for(|stopped| *stopped).await.is_ok() {
             stop.store(true, Ordering::Relaxed);
             eprintln!(
-                "\nstopping: the run checkpoints after this step (an evaluation under way \
+                "\nstopping: the run checkpoints after this step (an epoch's evaluation under way \
                  finishes first); a second Ctrl-C or SIGTERM ends it at once"
             );
         }

@@ -253,29 +253,59 @@ fn sigterm_checkpoints_the_run_where_it_stands_and_resume_goes_on_from_there() {
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
+/// A run of one epoch, two training episodes, with `eval` test episodes after it and `final_eval`
+/// at the end; its networks wide enough that a thousand episodes take about a second.
+fn one_epoch(eval: u32, final_eval: u32) -> String {
+    format!(
+        "env = \"POPendulum-v0\"\nsteps = 40\nepoch_length = 40\npretrain_steps = 30\n\
+         eval_episodes = {eval}\nfinal_eval_episodes = {final_eval}\n[env_params]\n\
+         max_episode_steps = 20\n[agent]\nbatch_size = 8\n[agent.encoder]\n\
+         kind = \"mlp\"\nhidden = 256\nlayers = 3\n"
+    )
+}
+
 #[test]
-fn a_second_signal_ends_the_run_at_once_and_keeps_its_checkpoint() {
-    // The final evaluation takes minutes; the first signal waits for it, the second does not.
+fn a_second_signal_ends_the_run_at_once() {
+    // The epoch's evaluation takes a minute; the first signal waits for it, the second does
+    // not.
     let dir = scratch("twice");
-    let text = "env = \"POPendulum-v0\"\nsteps = 40\nepoch_length = 40\npretrain_steps = 30\n\
-                eval_episodes = 1\nfinal_eval_episodes = 50000\n[env_params]\n\
-                max_episode_steps = 20\n[agent]\nbatch_size = 8\n[agent.encoder]\n\
-                kind = \"mlp\"\nhidden = 8\nlayers = 1\n";
-    // The header, two training episodes, the epoch's test episode and five of the final ones.
-    let (run, out) = trained_until_signalled(&dir, text, 9, 2);
+    // The header, two training episodes and five of the epoch's test episodes.
+    let (run, out) = trained_until_signalled(&dir, &one_epoch(50_000, 1), 8, 2);
     let err = stderr(&run);
     assert_eq!(run.status.code(), Some(143), "128 + SIGTERM: {err}");
     assert!(
         err.contains("a second Ctrl-C or SIGTERM ends it at once"),
         "{err}"
     );
+    assert!(
+        event_steps(&out, "checkpoint").is_empty(),
+        "ended before it"
+    );
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}
+
+#[test]
+fn a_signal_ends_the_final_evaluation_and_resume_evaluates_again_logging_each_episode_once() {
+    let dir = scratch("final");
+    // The header, two training episodes, the epoch's test episode and five of the final ones.
+    let (stopped, out) = trained_until_signalled(&dir, &one_epoch(1, 2000), 9, 1);
+    let err = stderr(&stopped);
+    assert_eq!(stopped.status.code(), Some(1), "{err}");
+    assert!(err.contains("stopped by a signal at step 40"), "{err}");
+    assert!(
+        episodes_in(&out) < 1 + 2 + 1 + 2000,
+        "the evaluation was cut short"
+    );
     assert_eq!(
         event_steps(&out, "checkpoint"),
         [40],
         "the last step's, once"
     );
-    assert!(event_steps(&out, "finished").is_empty());
-    assert!(out.join("checkpoint").join("actor.bpk").exists());
+
+    let resumed = polab(&["train", "--resume", out.to_str().expect("utf-8")]);
+    assert!(resumed.status.success(), "{}", stderr(&resumed));
+    assert_eq!(episodes_in(&out), 1 + 2 + 1 + 2000, "each episode once");
+    assert_eq!(event_steps(&out, "finished"), [40]);
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
 
