@@ -34,12 +34,11 @@ const OLD: &str = "checkpoint.old";
 pub fn checkpoint_dir(dir: &Path) -> Result<PathBuf, CheckpointError> {
     let target = dir.join("checkpoint");
     let (fresh, old) = (dir.join(FRESH), dir.join(OLD));
-    if !target.exists() && old.exists() {
-        let newest = if fresh.exists() { &fresh } else { &old };
-        std::fs::rename(newest, &target).map_err(|e| io("moving", newest, e))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(|e| io("removing", &old, e))?;
-        }
+    if !target.exists() && old.exists() && fresh.exists() {
+        std::fs::rename(&fresh, &target).map_err(|e| io("moving", &fresh, e))?;
+        #[cfg(unix)]
+        sync(dir)?;
+        std::fs::remove_dir_all(&old).map_err(|e| io("removing", &old, e))?;
     }
     Ok(target)
 }

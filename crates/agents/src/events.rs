@@ -25,12 +25,16 @@ pub enum Phase {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Spread {
     /// Mean.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub mean: f64,
     /// Sample standard deviation (n - 1).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub std: f64,
     /// Minimum.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub min: f64,
     /// Maximum.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub max: f64,
 }
 
@@ -47,6 +51,7 @@ impl Spread {
 }
 
 /// Reads back a figure that may be NaN: JSON has no NaN, so serde_json writes it as `null`.
+/// Every figure of an event is read through it, so that every line a log holds reads back.
 fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Option::<f64>::deserialize(d).map(|v| v.unwrap_or(f64::NAN))
 }
@@ -61,8 +66,10 @@ pub struct EpisodeRecord {
     /// Environment steps of training when it ended.
     pub step: u64,
     /// Sum of rewards.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub ret: f64,
     /// Sum of costs.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub cost: f64,
     /// Steps.
     pub length: usize,
@@ -78,8 +85,10 @@ pub struct EpochRecord {
     /// Gradient steps so far.
     pub updates: u64,
     /// Seconds of training so far (resumed runs count their earlier time).
+    #[serde(deserialize_with = "f64_or_nan")]
     pub wall_time: f64,
     /// Environment steps per second over this epoch.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub steps_per_second: f64,
     /// Mean return of the training episodes that ended in this epoch (NaN if none did).
     #[serde(deserialize_with = "f64_or_nan")]
@@ -92,8 +101,10 @@ pub struct EpochRecord {
     /// Costs of the deterministic evaluation episodes.
     pub test_cost: Spread,
     /// Entropy temperature at the epoch's end.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub alpha: f64,
     /// Safety temperature at the epoch's end.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub sigma: f64,
     /// The terms of sigma's last update, under a PID Lagrangian.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -114,8 +125,10 @@ pub struct EpochRecord {
     #[serde(deserialize_with = "f64_or_nan")]
     pub cost_threshold: f64,
     /// The thesis's R: the sum of all training rewards so far.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub cumulative_return: f64,
     /// The thesis's Z: the sum of all training costs so far.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub cumulative_cost: f64,
 }
 
@@ -139,8 +152,10 @@ pub enum Event {
         /// Total steps of the run.
         total: u64,
         /// Entropy temperature.
+        #[serde(deserialize_with = "f64_or_nan")]
         alpha: f64,
         /// Safety temperature.
+        #[serde(deserialize_with = "f64_or_nan")]
         sigma: f64,
     },
     /// An episode ended.
@@ -168,10 +183,13 @@ pub enum Event {
         #[serde(deserialize_with = "f64_or_nan")]
         train_cost: f64,
         /// Cumulative training return R.
+        #[serde(deserialize_with = "f64_or_nan")]
         cumulative_return: f64,
         /// Cumulative training cost Z.
+        #[serde(deserialize_with = "f64_or_nan")]
         cumulative_cost: f64,
         /// Seconds of training.
+        #[serde(deserialize_with = "f64_or_nan")]
         wall_time: f64,
     },
 }
@@ -234,58 +252,49 @@ impl Event {
 /// again (the episodes after it, a final evaluation under way) is dropped, so that the
 /// resumed run's logs hold each event once, as an uninterrupted run's do. The cut is at that
 /// checkpoint's event; a log without it (a crash between the checkpoint and its event)
-/// keeps the events up to `step`. The lines kept are kept as they were (`FileSink` writes a
-/// row of `epochs.csv` or `episodes.csv` for each epoch and episode event), and each file is
-/// replaced by a rename, so a crash here leaves a log to cut again.
+/// keeps the events up to `step`. All three files are written again from the events kept
+/// (`events.jsonl` as it was, figures being read back exactly, and the CSVs from it, however
+/// far a crash had let them drift), synced, and each swapped in by a rename, so a crash here
+/// leaves a log to cut again.
 pub fn rewind_logs(dir: &Path, step: u64) -> std::io::Result<Vec<Event>> {
-    let read = |name: &str| match std::fs::read_to_string(dir.join(name)) {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(String::new()),
-        text => text,
+    let text = match std::fs::read(dir.join(LOGS[0])) {
+        Ok(bytes) => String::from_utf8_lossy(&bytes).into_owned(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e),
     };
-    let text = read(LOGS[0])?;
     // A line cut short by a crash does not parse, and is dropped.
-    let logged: Vec<(&str, Event)> = text
+    let logged: Vec<Event> = text
         .lines()
-        .filter_map(|line| Some((line, serde_json::from_str(line).ok()?)))
+        .filter_map(|line| serde_json::from_str(line).ok())
         .collect();
-    let cut = logged
+    let kept = match logged
         .iter()
-        .rposition(|(_, e)| matches!(e, Event::Checkpoint { step: s } if *s == step));
-    let (mut lines, mut events) = (String::new(), Vec::new());
-    let (mut epochs, mut episodes) = (Vec::new(), Vec::new());
-    for (at, (line, event)) in logged.into_iter().enumerate() {
-        let keep = match cut {
-            Some(cut) => at <= cut,
-            None => event.step().is_some_and(|s| s <= step),
-        };
-        match &event {
-            Event::Epoch(_) => epochs.push(keep),
-            Event::Episode(_) => episodes.push(keep),
-            _ => {}
-        }
-        if keep {
-            lines.push_str(line);
-            lines.push('\n');
-            events.push(event);
-        }
-    }
-    // Each CSV's header, then the rows of the events kept.
-    let rows = |text: &str, kept: &[bool]| -> String {
-        let mut rows = text.lines();
-        let header = rows.next().map(|h| format!("{h}\n")).unwrap_or_default();
-        let kept_rows = rows.zip(kept).filter(|(_, k)| **k);
-        header + &kept_rows.map(|(r, _)| format!("{r}\n")).collect::<String>()
+        .rposition(|e| matches!(e, Event::Checkpoint { step: s } if *s == step))
+    {
+        Some(at) => logged[..=at].to_vec(),
+        None => logged
+            .into_iter()
+            .filter(|e| e.step().is_some_and(|s| s <= step))
+            .collect(),
     };
-    for (name, contents) in [
-        (LOGS[0], lines),
-        (LOGS[1], rows(&read(LOGS[1])?, &epochs)),
-        (LOGS[2], rows(&read(LOGS[2])?, &episodes)),
-    ] {
-        let fresh = dir.join(format!("{name}.tmp"));
-        std::fs::write(&fresh, contents)?;
-        std::fs::rename(&fresh, dir.join(name))?;
+    let fresh = dir.join("logs.tmp");
+    if fresh.exists() {
+        std::fs::remove_dir_all(&fresh)?;
     }
-    Ok(events)
+    std::fs::create_dir(&fresh)?;
+    let mut sink = FileSink::open(&fresh)?;
+    for event in &kept {
+        sink.emit(event)?;
+    }
+    drop(sink);
+    for log in LOGS {
+        File::open(fresh.join(log))?.sync_all()?;
+        std::fs::rename(fresh.join(log), dir.join(log))?;
+    }
+    #[cfg(unix)]
+    File::open(dir)?.sync_all()?;
+    std::fs::remove_dir(&fresh)?;
+    Ok(kept)
 }
 
 /// `EpochRecord` flattened for CSV, whose rows cannot nest.
@@ -417,5 +426,45 @@ mod tests {
             (back.step, back.test_return, back.cumulative_return),
             (500, spread, 2.0)
         );
+    }
+
+    #[test]
+    fn a_log_without_its_checkpoints_event_is_cut_at_its_step_keeping_nans_and_not_torn_lines() {
+        let dir = std::env::temp_dir().join(format!("polab-rewind-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let episode = |step: u64, ret: f64| {
+            Event::Episode(EpisodeRecord {
+                phase: Phase::Train,
+                epoch: 0,
+                step,
+                ret,
+                cost: 0.0,
+                length: 30,
+            })
+        };
+        let mut sink = FileSink::open(&dir).expect("files");
+        // A reward that was NaN: the line holds a null, and still reads back.
+        for event in [episode(30, f64::NAN), episode(60, 1.0), episode(90, 2.0)] {
+            sink.emit(&event).expect("written");
+        }
+        drop(sink);
+        let mut log = OpenOptions::new()
+            .append(true)
+            .open(dir.join(LOGS[0]))
+            .expect("log");
+        log.write_all(br#"{"event":"episode","pha"#)
+            .expect("a torn line");
+
+        let kept = rewind_logs(&dir, 60).expect("rewound");
+        assert_eq!(kept.len(), 2, "{kept:?}");
+        assert!(matches!(kept[0], Event::Episode(e) if e.ret.is_nan()));
+        let lines = |name: &str| {
+            let text = std::fs::read_to_string(dir.join(name)).expect("log");
+            text.lines().count()
+        };
+        assert_eq!(lines(LOGS[0]), 2, "the torn line and step 90 are gone");
+        assert_eq!(lines(LOGS[2]), 1 + 2, "the header and two rows");
+        std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 }

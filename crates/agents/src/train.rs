@@ -670,10 +670,12 @@ impl Trainer {
                 let epoch = self.epoch_end(now, now - epoch_began, sink)?;
                 sink.emit(&Event::Epoch(epoch))?;
                 self.progress.wall_time = wall(&started);
-                epoch_began = self.progress.wall_time;
-                self.progress.epoch_start_wall = Some(epoch_began);
+                self.progress.epoch_start_wall = Some(self.progress.wall_time);
                 self.checkpoint(sink)?;
                 checkpointed = Some(self.progress.step);
+                // The next epoch is timed from after the checkpoint's writing (in a run
+                // resumed from it, from just before).
+                epoch_began = wall(&started);
             }
         }
         // A stop ends the final evaluation too: the checkpoint of the last step stands, and

@@ -3,10 +3,12 @@
 
 use tokio::sync::watch;
 
-/// Turns true at the first SIGTERM or SIGINT; a second one ends the process at once, for a
-/// user who will not wait for the checkpoint (exit status 128 + the signal's number, as the
-/// shell reports a process that a signal killed). The handlers are in place when it returns
-/// (a signal that came before the spawned task first ran would otherwise kill the process).
+/// Turns true at the first SIGTERM or SIGINT. A second Ctrl-C (SIGINT) ends the process at
+/// once, with the status the shell reports for it (130), for a user who will not wait for
+/// the checkpoint; a second SIGTERM is ignored, since process managers send one to every
+/// process of a group (systemd stopping a unit, then the worker its job's group). The
+/// handlers are in place when it returns (a signal that came before the spawned task first
+/// ran would otherwise kill the process).
 pub(crate) fn stop_signal() -> std::io::Result<watch::Receiver<bool>> {
     let (tx, rx) = watch::channel(false);
     let mut signals = Signals::listen()?;
@@ -14,8 +16,8 @@ pub(crate) fn stop_signal() -> std::io::Result<watch::Receiver<bool>> {
         signals.next().await;
         tracing::info!("stopping: runs checkpoint, and jobs go back to the queue");
         let _ = tx.send(true);
-        let status = signals.next().await;
-        std::process::exit(status);
+        signals.next_interrupt().await;
+        std::process::exit(130);
     });
     Ok(rx)
 }
@@ -42,17 +44,22 @@ impl Signals {
         Ok(Self {})
     }
 
-    /// Waits for the next signal; the exit status that its default action would give.
-    async fn next(&mut self) -> i32 {
+    /// Waits for the next SIGTERM or SIGINT.
+    async fn next(&mut self) {
         #[cfg(unix)]
         tokio::select! {
-            _ = self.interrupt.recv() => 130,
-            _ = self.term.recv() => 143,
+            _ = self.interrupt.recv() => {}
+            _ = self.term.recv() => {}
         }
         #[cfg(not(unix))]
-        {
-            let _ = tokio::signal::ctrl_c().await;
-            130
-        }
+        let _ = tokio::signal::ctrl_c().await;
+    }
+
+    /// Waits for the next SIGINT; SIGTERMs, still caught, are let pass.
+    async fn next_interrupt(&mut self) {
+        #[cfg(unix)]
+        self.interrupt.recv().await;
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
     }
 }

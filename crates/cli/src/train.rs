@@ -183,7 +183,7 @@ fn stop_on_signal(stop: Arc<AtomicBool>) -> anyhow::Result<tokio::runtime::Runti
             stop.store(true, Ordering::Relaxed);
             eprintln!(
                 "\nstopping: the run checkpoints after this step (an epoch's evaluation under way \
-                 finishes first); a second Ctrl-C or SIGTERM ends it at once"
+                 finishes first); a second Ctrl-C ends it at once"
             );
         }
     });

@@ -168,16 +168,16 @@ fn event_steps(dir: &Path, event: &str) -> Vec<u64> {
 /// `polab train ARGS`, left to run until `episodes.csv` in `out` has `rows` rows, then sent
 /// SIGTERM; its output once it has exited.
 fn terminated_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize) -> Output {
-    signalled_after(args, out, rows, 1)
+    signalled_after(args, out, rows, &["TERM"])
 }
 
-/// `polab train --config` with the config `text`, into `dir/run`, sent `signals` SIGTERMs as
+/// `polab train --config` with the config `text`, into `dir/run`, sent `signals` as
 /// [`signalled_after`] sends them; its output, and the run's directory.
 fn trained_until_signalled(
     dir: &Path,
     text: &str,
     rows: usize,
-    signals: usize,
+    signals: &[&str],
 ) -> (Output, PathBuf) {
     let config = config_file(dir, "run.toml", text);
     let out = dir.join("run");
@@ -191,8 +191,8 @@ fn trained_until_signalled(
     (signalled_after(&args, &out, rows, signals), out)
 }
 
-/// As [`terminated_after`], with `signals` SIGTERMs a second apart.
-fn signalled_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize, signals: usize) -> Output {
+/// As [`terminated_after`], with the `signals` (`kill`'s names) a second apart.
+fn signalled_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize, signals: &[&str]) -> Output {
     let child = Command::new(env!("CARGO_BIN_EXE_polab"))
         .args(args)
         .stderr(std::process::Stdio::piped())
@@ -207,12 +207,14 @@ fn signalled_after(args: &[&std::ffi::OsStr], out: &Path, rows: usize, signals: 
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
     let pid = child.id().to_string();
-    for i in 0..signals {
+    for (i, signal) in signals.iter().enumerate() {
         if i > 0 {
             std::thread::sleep(std::time::Duration::from_secs(1));
         }
-        let sent = Command::new("kill").args(["-TERM", &pid]).status();
-        assert!(sent.expect("kill runs").success(), "SIGTERM to {pid}");
+        let sent = Command::new("kill")
+            .args([&format!("-{signal}"), &pid])
+            .status();
+        assert!(sent.expect("kill runs").success(), "SIG{signal} to {pid}");
     }
     child.wait_with_output().expect("polab exits")
 }
@@ -224,7 +226,7 @@ fn sigterm_checkpoints_the_run_where_it_stands_and_resume_goes_on_from_there() {
     let text = "env = \"POPendulum-v0\"\nsteps = 1000000\nepoch_length = 1000000\n\
                 pretrain_steps = 30\n[env_params]\nmax_episode_steps = 20\n[agent]\n\
                 batch_size = 8\n[agent.encoder]\nkind = \"mlp\"\nhidden = 8\nlayers = 1\n";
-    let (first, out) = trained_until_signalled(&dir, text, 4, 1);
+    let (first, out) = trained_until_signalled(&dir, text, 4, &["TERM"]);
     let err = stderr(&first);
     assert_eq!(first.status.code(), Some(1), "{err}");
     assert!(
@@ -265,18 +267,17 @@ fn one_epoch(eval: u32, final_eval: u32) -> String {
 }
 
 #[test]
-fn a_second_signal_ends_the_run_at_once() {
-    // The epoch's evaluation takes a minute; the first signal waits for it, the second does
-    // not.
+fn a_second_ctrl_c_ends_the_run_at_once() {
+    // The epoch's evaluation takes a minute; the first signal waits for it, a second Ctrl-C
+    // does not.
     let dir = scratch("twice");
     // The header, two training episodes and five of the epoch's test episodes.
-    let (run, out) = trained_until_signalled(&dir, &one_epoch(50_000, 1), 8, 2);
+    // Two SIGTERMs first, as a process manager may send: the second is let pass.
+    let signals = ["TERM", "TERM", "INT"];
+    let (run, out) = trained_until_signalled(&dir, &one_epoch(50_000, 1), 8, &signals);
     let err = stderr(&run);
-    assert_eq!(run.status.code(), Some(143), "128 + SIGTERM: {err}");
-    assert!(
-        err.contains("a second Ctrl-C or SIGTERM ends it at once"),
-        "{err}"
-    );
+    assert_eq!(run.status.code(), Some(130), "128 + SIGINT: {err}");
+    assert!(err.contains("a second Ctrl-C ends it at once"), "{err}");
     assert!(
         event_steps(&out, "checkpoint").is_empty(),
         "ended before it"
@@ -288,7 +289,7 @@ fn a_second_signal_ends_the_run_at_once() {
 fn a_signal_ends_the_final_evaluation_and_resume_evaluates_again_logging_each_episode_once() {
     let dir = scratch("final");
     // The header, two training episodes, the epoch's test episode and five of the final ones.
-    let (stopped, out) = trained_until_signalled(&dir, &one_epoch(1, 2000), 9, 1);
+    let (stopped, out) = trained_until_signalled(&dir, &one_epoch(1, 2000), 9, &["TERM"]);
     let err = stderr(&stopped);
     assert_eq!(stopped.status.code(), Some(1), "{err}");
     assert!(err.contains("stopped by a signal at step 40"), "{err}");

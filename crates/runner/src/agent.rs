@@ -187,9 +187,12 @@ fn trainer_for(
         && trainer.config() == &config
     {
         // The earlier attempt's events up to the checkpoint: the new execution receives them
-        // first, so that it holds the whole run.
-        let earlier = polab_agents::rewind_logs(dir, trainer.step())
-            .map_err(|e| format!("cutting the logs back to the checkpoint: {e}"))?;
+        // first, so that it holds the whole run. Logs that cannot be cut (a full disk) cost
+        // the execution its earlier events, not the job its checkpoint.
+        let earlier = polab_agents::rewind_logs(dir, trainer.step()).unwrap_or_else(|e| {
+            tracing::warn!(error = %e, "the job's logs could not be cut back to its checkpoint");
+            Vec::new()
+        });
         return Ok((trainer, earlier));
     }
     let _ = std::fs::remove_dir_all(dir);

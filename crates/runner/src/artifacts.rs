@@ -257,7 +257,10 @@ async fn fetch(client: &Client, artifact: &Artifact, dir: &Path) -> Result<(), S
 /// Unpacks a checkpoint or a policy tar into `dir`, replacing the checkpoint and logs there.
 pub fn unpack(tar: &Path, dir: &Path) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
-    let _ = std::fs::remove_dir_all(dir.join(CHECKPOINT));
+    // A swap that a crash cut off, too: the checkpoint unpacked is the run's now.
+    for stale in [CHECKPOINT, "checkpoint.tmp", "checkpoint.old"] {
+        let _ = std::fs::remove_dir_all(dir.join(stale));
+    }
     for log in LOGS {
         let _ = std::fs::remove_file(dir.join(log));
     }
