@@ -232,8 +232,9 @@ impl FileSink {
     }
 }
 
-/// The run's log files, which [`FileSink`] writes and [`rewind_logs`] cuts back.
-const LOGS: [&str; 3] = ["events.jsonl", "epochs.csv", "episodes.csv"];
+/// The run's log files, which [`FileSink`] writes and [`rewind_logs`] cuts back (and a
+/// worker carries with each checkpoint).
+pub const LOGS: [&str; 3] = ["events.jsonl", "epochs.csv", "episodes.csv"];
 
 impl Event {
     /// The environment step it reports; none for progress and the run's end.

@@ -22,7 +22,7 @@ pub use backend::{Backend, threads};
 pub use checkpoint::checkpoint_dir;
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};
 pub use error::{CheckpointError, ConfigError, SacError, UpdateError};
-pub use events::{Event, FileSink, Sink, VecSink, rewind_logs};
+pub use events::{Event, FileSink, LOGS, Sink, VecSink, rewind_logs};
 pub use experience::{MixOrder, PretrainMix, PretrainPolicy, Replay};
 pub use replay::{Batch, ReplayBuffer};
 pub use sac::{Dims, ParamCounts, Sac, SacConfig, UpdateStats};

@@ -16,14 +16,13 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use polab_agents::LOGS;
 use polab_api::{Artifact, ArtifactKind, ArtifactUpload, Client, ClientError, JobId};
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
 /// Where the trainer keeps its checkpoint in a job's directory.
 const CHECKPOINT: &str = "checkpoint";
-/// The run's logs, carried with its checkpoint so that a resumed run holds them whole.
-const LOGS: [&str; 3] = ["events.jsonl", "epochs.csv", "episodes.csv"];
 /// What a policy is made of: the files `polab eval` reads.
 const POLICY_FILES: [&str; 2] = ["config.json", "actor.bpk"];
 /// Snapshots and packed tars, under the job's directory.
