@@ -13,11 +13,12 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::ops::FloatTensorOps;
 use burn::prelude::Shape;
 
-use super::simd::{Lanes, flush_vanished, map_lanes, part, sigmoid, tanh, vectorized};
+use super::simd::{Lanes, flush_vanished, map_lanes, part, sigmoid, tanh, vectorized_along};
 use super::{PIECE_ROWS, dims3, in_pieces, tensor, values};
 
-/// The arithmetic of one step of a recurrent cell, for one row of `H` units. The projections
-/// `gx = x W_x` and `gh = h W_h` come without their biases, `GATES` blocks of `H` each.
+/// The arithmetic of one step of a recurrent cell, for one row of `H` units, in the vectors of
+/// the instruction set `S` the caller is compiled for. The projections `gx = x W_x` and
+/// `gh = h W_h` come without their biases, `GATES` blocks of `H` each.
 pub(super) trait Cell: Copy + Debug + Send + Sync + 'static {
     /// Blocks of the projections.
     const GATES: usize;
@@ -29,7 +30,7 @@ pub(super) trait Cell: Copy + Debug + Send + Sync + 'static {
 
     /// `next_h` (and `next_c`) from the projections and the state; with `KEEP`, what the
     /// backward pass needs into `saved`.
-    fn forward<const KEEP: bool>(
+    fn forward<S: Simd, const KEEP: bool>(
         rows: Projections<'_>,
         h: &[f32],
         c: &[f32],
@@ -42,7 +43,7 @@ pub(super) trait Cell: Copy + Debug + Send + Sync + 'static {
     /// projections' pre-activations (`dgx`, `dgh`) and the parts of the previous state's
     /// gradients that do not pass through `W_h` (`carried_h`, `carried_c`).
     #[allow(clippy::too_many_arguments)]
-    fn backward(
+    fn backward<S: Simd>(
         saved: &[f32],
         h: &[f32],
         dh: &[f32],
@@ -83,7 +84,7 @@ impl Cell for GruCell {
     const CELL_STATE: bool = false;
 
     #[inline(always)]
-    fn forward<const KEEP: bool>(
+    fn forward<S: Simd, const KEEP: bool>(
         p: Projections<'_>,
         h: &[f32],
         _: &[f32],
@@ -97,14 +98,14 @@ impl Cell for GruCell {
         let inputs = [xr, bxr, hr, bhr, xz, bxz, hz, bhz, xn, bxn, hn, bhn, h];
         if KEEP {
             let [sr, sz, sc, shn] = split4(saved, n);
-            map_lanes::<GruStep, 13, 5>(inputs, [next_h, sr, sz, sc, shn]);
+            map_lanes::<S, GruStep, 13, 5>(inputs, [next_h, sr, sz, sc, shn]);
         } else {
-            map_lanes::<GruStepOutput, 13, 1>(inputs, [next_h]);
+            map_lanes::<S, GruStepOutput, 13, 1>(inputs, [next_h]);
         }
     }
 
     #[inline(always)]
-    fn backward(
+    fn backward<S: Simd>(
         saved: &[f32],
         h: &[f32],
         dh: &[f32],
@@ -120,7 +121,7 @@ impl Cell for GruCell {
         let [dxr, dxz, dxn] = split3(dgx, n);
         let [dhr, dhz, dhn] = split3(dgh, n);
         let outputs = [dxr, dxz, dxn, dhr, dhz, dhn, carried_h];
-        map_lanes::<GruStepBackward, 6, 7>([sr, sz, sc, shn, h, dh], outputs);
+        map_lanes::<S, GruStepBackward, 6, 7>([sr, sz, sc, shn, h, dh], outputs);
     }
 }
 
@@ -234,7 +235,7 @@ impl Cell for LstmCell {
     const CELL_STATE: bool = true;
 
     #[inline(always)]
-    fn forward<const KEEP: bool>(
+    fn forward<S: Simd, const KEEP: bool>(
         p: Projections<'_>,
         h: &[f32],
         c: &[f32],
@@ -256,14 +257,14 @@ impl Cell for LstmCell {
             let (first, rest) = saved[..6 * n].split_at_mut(4 * n);
             let [si, sf, so, sg] = split4(first, n);
             let (sc, stc) = rest.split_at_mut(n);
-            map_lanes::<LstmStep, 17, 8>(inputs, [next_h, next_c, si, sf, so, sg, sc, stc]);
+            map_lanes::<S, LstmStep, 17, 8>(inputs, [next_h, next_c, si, sf, so, sg, sc, stc]);
         } else {
-            map_lanes::<LstmStepOutput, 17, 2>(inputs, [next_h, next_c]);
+            map_lanes::<S, LstmStepOutput, 17, 2>(inputs, [next_h, next_c]);
         }
     }
 
     #[inline(always)]
-    fn backward(
+    fn backward<S: Simd>(
         saved: &[f32],
         _: &[f32],
         dh: &[f32],
@@ -277,7 +278,7 @@ impl Cell for LstmCell {
         let [si, sf, so, sg, sc, stc] = [0, 1, 2, 3, 4, 5].map(|k| part(saved, k, n));
         let [dxi, dxf, dxo, dxg] = split4(dgx, n);
         let outputs = [dxi, dxf, dxo, dxg, carried_c];
-        map_lanes::<LstmStepBackward, 8, 5>([si, sf, so, sg, sc, stc, dh, dc], outputs);
+        map_lanes::<S, LstmStepBackward, 8, 5>([si, sf, so, sg, sc, stc, dh, dc], outputs);
         // The hidden side's pre-activations are the x side's: the two projections are summed.
         dgh[..4 * n].copy_from_slice(&dgx[..4 * n]);
         // `h` reaches the next step only through `W_h`.
@@ -396,21 +397,24 @@ impl<C: Cell> Tape<C> {
             }
             let (mut next_h, mut next_c) = (vec![0.0; rows], vec![0.0; cells]);
             let step_saved = rows * C::SAVED;
-            vectorized(ForwardStep::<C> {
+            vectorized_along(
                 hidden,
-                len,
-                t,
-                gx: &gx,
-                b_x: &b_x,
-                gh: &gh[..batch * width],
-                b_h: &b_h,
-                h: &h_now,
-                c: &c,
-                next_h: &mut next_h,
-                next_c: &mut next_c,
-                saved: keep.then(|| &mut saved[t * step_saved..][..step_saved]),
-                cell: PhantomData,
-            });
+                ForwardStep::<C> {
+                    hidden,
+                    len,
+                    t,
+                    gx: &gx,
+                    b_x: &b_x,
+                    gh: &gh[..batch * width],
+                    b_h: &b_h,
+                    h: &h_now,
+                    c: &c,
+                    next_h: &mut next_h,
+                    next_c: &mut next_c,
+                    saved: keep.then(|| &mut saved[t * step_saved..][..step_saved]),
+                    cell: PhantomData,
+                },
+            );
             h = tensor(next_h, [batch, hidden]);
             c = next_c;
         }
@@ -444,20 +448,23 @@ impl<C: Cell> Tape<C> {
             let (mut carried_h, mut carried_c) = (vec![0.0; rows], vec![0.0; cells]);
             let step_saved = rows * C::SAVED;
             let step_dgh = &mut dgh[t * batch * width..][..batch * width];
-            vectorized(BackwardStep::<C> {
+            vectorized_along(
                 hidden,
-                len,
-                t,
-                saved: &saved[t * step_saved..][..step_saved],
-                h: &states[t * rows..][..rows],
-                dh: &dh,
-                dc: &dc,
-                dgx: &mut dgx,
-                dgh: step_dgh,
-                carried_h: &mut carried_h,
-                carried_c: &mut carried_c,
-                cell: PhantomData,
-            });
+                BackwardStep::<C> {
+                    hidden,
+                    len,
+                    t,
+                    saved: &saved[t * step_saved..][..step_saved],
+                    h: &states[t * rows..][..rows],
+                    dh: &dh,
+                    dc: &dc,
+                    dgx: &mut dgx,
+                    dgh: step_dgh,
+                    carried_h: &mut carried_h,
+                    carried_c: &mut carried_c,
+                    cell: PhantomData,
+                },
+            );
             if t > 0 {
                 let step = tensor(step_dgh.to_vec(), [batch, width]);
                 let through = Flex::float_matmul(step, w_h_t.clone());
@@ -489,8 +496,9 @@ impl<C: Cell> Tape<C> {
     }
 }
 
-/// The cell arithmetic of forward step `t` over every row, in the widest SIMD the CPU has
-/// (the cell is inlined into `with_simd`, which pulp compiles per instruction set).
+/// The cell arithmetic of forward step `t` over every row, in AVX-512 where the CPU has it and
+/// the units fill its vectors, else in AVX2 (the cell is inlined into `with_simd`, which pulp
+/// compiles per instruction set).
 struct ForwardStep<'a, C> {
     hidden: usize,
     len: usize,
@@ -531,9 +539,9 @@ impl<C: Cell> WithSimd for ForwardStep<'_, C> {
             match &mut self.saved {
                 Some(saved) => {
                     let saved = &mut saved[b * C::SAVED * n..][..C::SAVED * n];
-                    C::forward::<true>(rows, h, c, next_h, next_c, saved);
+                    C::forward::<S, true>(rows, h, c, next_h, next_c, saved);
                 }
-                None => C::forward::<false>(rows, h, c, next_h, next_c, &mut []),
+                None => C::forward::<S, false>(rows, h, c, next_h, next_c, &mut []),
             }
         }
     }
@@ -566,7 +574,7 @@ impl<C: Cell> WithSimd for BackwardStep<'_, C> {
         let n = self.hidden;
         let (width, cw) = (C::GATES * n, if C::CELL_STATE { n } else { 0 });
         for b in 0..self.h.len() / n {
-            C::backward(
+            C::backward::<S>(
                 &self.saved[b * C::SAVED * n..][..C::SAVED * n],
                 &self.h[b * n..][..n],
                 &self.dh[b * n..][..n],
@@ -576,6 +584,107 @@ impl<C: Cell> WithSimd for BackwardStep<'_, C> {
                 &mut self.carried_h[b * n..][..n],
                 &mut self.carried_c[b * cw..][..cw],
             );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn run<K: WithSimd>(scalar: bool, hidden: usize, kernel: K) -> K::Output {
+        if scalar {
+            pulp::Simd::vectorize(pulp::Scalar::new(), kernel)
+        } else {
+            vectorized_along(hidden, kernel)
+        }
+    }
+
+    /// A forward step of cell `C` over `rows` rows of `hidden` units, then its backward, lane by
+    /// lane in scalar code or in the vector instructions the layer runs them with: every output.
+    fn step<C: Cell>(scalar: bool, rows: usize, hidden: usize) -> Vec<Vec<f32>> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(hidden as u64);
+        let mut random =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-2.0..2.0)).collect() };
+        let (width, cells) = (
+            C::GATES * hidden,
+            if C::CELL_STATE { rows * hidden } else { 0 },
+        );
+        let [gx, b_x, gh, b_h, h, c, dh, dc] = [
+            rows * width,
+            width,
+            rows * width,
+            width,
+            rows * hidden,
+            cells,
+            rows * hidden,
+            cells,
+        ]
+        .map(&mut random);
+        let (mut next_h, mut next_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
+        let mut saved = vec![0.0; rows * C::SAVED * hidden];
+        let kernel = ForwardStep::<C> {
+            hidden,
+            len: 1,
+            t: 0,
+            gx: &gx,
+            b_x: &b_x,
+            gh: &gh,
+            b_h: &b_h,
+            h: &h,
+            c: &c,
+            next_h: &mut next_h,
+            next_c: &mut next_c,
+            saved: Some(&mut saved),
+            cell: PhantomData,
+        };
+        run(scalar, hidden, kernel);
+        let (mut dgx, mut dgh) = (vec![0.0; rows * width], vec![0.0; rows * width]);
+        let (mut carried_h, mut carried_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
+        let kernel = BackwardStep::<C> {
+            hidden,
+            len: 1,
+            t: 0,
+            saved: &saved,
+            h: &h,
+            dh: &dh,
+            dc: &dc,
+            dgx: &mut dgx,
+            dgh: &mut dgh,
+            carried_h: &mut carried_h,
+            carried_c: &mut carried_c,
+            cell: PhantomData,
+        };
+        run(scalar, hidden, kernel);
+        vec![next_h, next_c, saved, dgx, dgh, carried_h, carried_c]
+    }
+
+    fn assert_same_bits<C: Cell>(hidden: usize) {
+        let (scalar, vector) = (step::<C>(true, 3, hidden), step::<C>(false, 3, hidden));
+        let cell = std::any::type_name::<C>();
+        let bits = |x: &[f32]| x.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (i, (s, v)) in scalar.iter().zip(&vector).enumerate() {
+            assert_eq!(bits(s), bits(v), "{cell}, {hidden} units, output {i}");
+        }
+        // The GRU has no `c`, and the LSTM carries its gradient through `c` alone.
+        let written = |i: usize| scalar[i].iter().any(|x| *x != 0.0);
+        let carried = if C::CELL_STATE { 6 } else { 5 };
+        for i in [0, 2, 3, 4, carried] {
+            assert!(
+                written(i),
+                "{cell}, {hidden} units: output {i} is all zeros"
+            );
+        }
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_scalar_codes_bits() {
+        // 16 and 32 units run sixteen lanes wide under AVX-512 where the CPU has it; 8 runs
+        // eight wide under AVX2, and 12 leaves four units to the scalar tail.
+        for hidden in [8, 12, 16, 32] {
+            assert_same_bits::<GruCell>(hidden);
+            assert_same_bits::<LstmCell>(hidden);
         }
     }
 }

@@ -121,15 +121,28 @@ pub(super) trait Lanes<const I: usize, const O: usize> {
     fn apply(x: [f32; I]) -> [f32; O];
 }
 
-/// `outputs[o][j] = F::apply(inputs[..][j])[o]` for every `j`, eight lanes at a time through local
-/// arrays: the compiler can then keep each lane in a vector register, which it will not do
-/// across a dozen slices it cannot prove apart.
+/// `outputs[o][j] = F::apply(inputs[..][j])[o]` for every `j`, one vector of `S` at a time
+/// through local arrays: the compiler can then keep each lane in a vector register, which it
+/// will not do across a dozen slices it cannot prove apart. Vectors of sixteen lanes (AVX-512)
+/// are run sixteen wide, all others eight wide.
 #[inline(always)]
-pub(super) fn map_lanes<F: Lanes<I, O>, const I: usize, const O: usize>(
+pub(super) fn map_lanes<S: pulp::Simd, F: Lanes<I, O>, const I: usize, const O: usize>(
+    inputs: [&[f32]; I],
+    outputs: [&mut [f32]; O],
+) {
+    if size_of::<S::f32s>() == 16 * size_of::<f32>() {
+        map_lanes_by::<F, I, O, 16>(inputs, outputs);
+    } else {
+        map_lanes_by::<F, I, O, 8>(inputs, outputs);
+    }
+}
+
+/// [`map_lanes`], `W` lanes at a time.
+#[inline(always)]
+fn map_lanes_by<F: Lanes<I, O>, const I: usize, const O: usize, const W: usize>(
     inputs: [&[f32]; I],
     mut outputs: [&mut [f32]; O],
 ) {
-    const W: usize = 8;
     let n = outputs[0].len();
     let mut j = 0;
     while j + W <= n {
