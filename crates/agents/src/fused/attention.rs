@@ -431,16 +431,9 @@ impl WithSimd for AttentionRowsBackward<'_> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::simd::vectorized_or_scalar;
     use super::*;
     use rand::{Rng, SeedableRng};
-
-    fn run<K: WithSimd>(scalar: bool, len: usize, kernel: K) -> K::Output {
-        if scalar {
-            pulp::Simd::vectorize(pulp::Scalar::new(), kernel)
-        } else {
-            vectorized_along(len, kernel)
-        }
-    }
 
     /// The forward's output and statistics and the backward's gradient of `qkv`, for `rows`
     /// rows, lane by lane in scalar code or in the vector instructions the kernels run with.
@@ -461,7 +454,7 @@ mod tests {
             out: &mut out,
             stats: Some(&mut stats),
         };
-        run(scalar, len, kernel);
+        vectorized_or_scalar(scalar, len, kernel);
         let mut dqkv = vec![0.0; qkv.len()];
         let kernel = AttentionRowsBackward {
             qkv: &qkv,
@@ -473,7 +466,7 @@ mod tests {
             dim,
             dqkv: &mut dqkv,
         };
-        run(scalar, len, kernel);
+        vectorized_or_scalar(scalar, len, kernel);
         [out, stats, dqkv]
     }
 

@@ -590,16 +590,9 @@ impl<C: Cell> WithSimd for BackwardStep<'_, C> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::simd::vectorized_or_scalar;
     use super::*;
     use rand::{Rng, SeedableRng};
-
-    fn run<K: WithSimd>(scalar: bool, hidden: usize, kernel: K) -> K::Output {
-        if scalar {
-            pulp::Simd::vectorize(pulp::Scalar::new(), kernel)
-        } else {
-            vectorized_along(hidden, kernel)
-        }
-    }
 
     /// A forward step of cell `C` over `rows` rows of `hidden` units, then its backward, lane by
     /// lane in scalar code or in the vector instructions the layer runs them with: every output.
@@ -639,7 +632,7 @@ mod tests {
             saved: Some(&mut saved),
             cell: PhantomData,
         };
-        run(scalar, hidden, kernel);
+        vectorized_or_scalar(scalar, hidden, kernel);
         let (mut dgx, mut dgh) = (vec![0.0; rows * width], vec![0.0; rows * width]);
         let (mut carried_h, mut carried_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
         let kernel = BackwardStep::<C> {
@@ -656,7 +649,7 @@ mod tests {
             carried_c: &mut carried_c,
             cell: PhantomData,
         };
-        run(scalar, hidden, kernel);
+        vectorized_or_scalar(scalar, hidden, kernel);
         vec![next_h, next_c, saved, dgx, dgh, carried_h, carried_c]
     }
 

@@ -26,6 +26,21 @@ pub(super) fn vectorized_along<K: pulp::WithSimd>(lanes: usize, kernel: K) -> K:
     vectorized(kernel)
 }
 
+/// [`vectorized_along`], or with `scalar` the kernel in scalar code, lane by lane: what the
+/// tests hold every instruction set to.
+#[cfg(test)]
+pub(super) fn vectorized_or_scalar<K: pulp::WithSimd>(
+    scalar: bool,
+    lanes: usize,
+    kernel: K,
+) -> K::Output {
+    if scalar {
+        pulp::Simd::vectorize(pulp::Scalar::new(), kernel)
+    } else {
+        vectorized_along(lanes, kernel)
+    }
+}
+
 /// `e^x` for f32 without a libm call, so that loops over it vectorise: `2^k e^r` with
 /// `k = round(x / ln 2)` and Cephes' degree-6 polynomial for `e^r` (`|r| <= ln 2 / 2`), in
 /// fused multiply-adds; within 3e-7 of `e^x` relatively (some 2.5 ulp), saturating at `e^-87`
