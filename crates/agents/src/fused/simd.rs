@@ -136,10 +136,10 @@ pub(super) trait Lanes<const I: usize, const O: usize> {
     fn apply(x: [f32; I]) -> [f32; O];
 }
 
-/// `outputs[o][j] = F::apply(inputs[..][j])[o]` for every `j`, one vector of `S` at a time
-/// through local arrays: the compiler can then keep each lane in a vector register, which it
-/// will not do across a dozen slices it cannot prove apart. Vectors of sixteen lanes (AVX-512)
-/// are run sixteen wide, all others eight wide.
+/// `outputs[o][j] = F::apply(inputs[..][j])[o]` for every `j`, through local arrays as wide as
+/// a vector of the instruction set `S`: sixteen lanes where it has sixteen (AVX-512), else
+/// eight. The compiler can then keep each lane in a vector register, which it will not do
+/// across a dozen slices it cannot prove apart.
 #[inline(always)]
 pub(super) fn map_lanes<S: pulp::Simd, F: Lanes<I, O>, const I: usize, const O: usize>(
     inputs: [&[f32]; I],
