@@ -497,8 +497,8 @@ impl<C: Cell> Tape<C> {
 }
 
 /// The cell arithmetic of forward step `t` over every row, in AVX-512 where the CPU has it and
-/// the units fill its vectors, else in AVX2 (the cell is inlined into `with_simd`, which pulp
-/// compiles per instruction set).
+/// the units fill its vectors, else as [`super::simd::vectorized`] picks (the cell is inlined
+/// into `with_simd`, which pulp compiles per instruction set).
 struct ForwardStep<'a, C> {
     hidden: usize,
     len: usize,
@@ -615,24 +615,30 @@ mod tests {
             cells,
         ]
         .map(&mut random);
+        let forward = |next_h: &mut [f32], next_c: &mut [f32], saved: Option<&mut [f32]>| {
+            let kernel = ForwardStep::<C> {
+                hidden,
+                len: 1,
+                t: 0,
+                gx: &gx,
+                b_x: &b_x,
+                gh: &gh,
+                b_h: &b_h,
+                h: &h,
+                c: &c,
+                next_h,
+                next_c,
+                saved,
+                cell: PhantomData,
+            };
+            vectorized_or_scalar(scalar, hidden, kernel);
+        };
         let (mut next_h, mut next_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
         let mut saved = vec![0.0; rows * C::SAVED * hidden];
-        let kernel = ForwardStep::<C> {
-            hidden,
-            len: 1,
-            t: 0,
-            gx: &gx,
-            b_x: &b_x,
-            gh: &gh,
-            b_h: &b_h,
-            h: &h,
-            c: &c,
-            next_h: &mut next_h,
-            next_c: &mut next_c,
-            saved: Some(&mut saved),
-            cell: PhantomData,
-        };
-        vectorized_or_scalar(scalar, hidden, kernel);
+        forward(&mut next_h, &mut next_c, Some(&mut saved));
+        // The untaped forward, which the target networks run.
+        let (mut untaped_h, mut untaped_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
+        forward(&mut untaped_h, &mut untaped_c, None);
         let (mut dgx, mut dgh) = (vec![0.0; rows * width], vec![0.0; rows * width]);
         let (mut carried_h, mut carried_c) = (vec![0.0; rows * hidden], vec![0.0; cells]);
         let kernel = BackwardStep::<C> {
@@ -650,7 +656,20 @@ mod tests {
             cell: PhantomData,
         };
         vectorized_or_scalar(scalar, hidden, kernel);
-        vec![next_h, next_c, saved, dgx, dgh, carried_h, carried_c]
+        vec![
+            next_h, next_c, saved, dgx, dgh, carried_h, carried_c, untaped_h, untaped_c,
+        ]
+    }
+
+    /// The lanes `vectorized_along` runs a kernel `hidden` units wide in.
+    struct LaneCount;
+
+    impl WithSimd for LaneCount {
+        type Output = usize;
+
+        fn with_simd<S: Simd>(self, _: S) -> usize {
+            size_of::<S::f32s>() / size_of::<f32>()
+        }
     }
 
     fn assert_same_bits<C: Cell>(hidden: usize) {
@@ -660,10 +679,20 @@ mod tests {
         for (i, (s, v)) in scalar.iter().zip(&vector).enumerate() {
             assert_eq!(bits(s), bits(v), "{cell}, {hidden} units, output {i}");
         }
+        let [taped_h, taped_c, untaped_h, untaped_c] = [0, 1, 7, 8].map(|i| bits(&scalar[i]));
+        assert_eq!(
+            (taped_h, taped_c),
+            (untaped_h, untaped_c),
+            "{cell}: untaped"
+        );
         // The GRU has no `c`, and the LSTM carries its gradient through `c` alone.
         let written = |i: usize| scalar[i].iter().any(|x| *x != 0.0);
-        let carried = if C::CELL_STATE { 6 } else { 5 };
-        for i in [0, 2, 3, 4, carried] {
+        let outputs: &[usize] = if C::CELL_STATE {
+            &[0, 1, 2, 3, 4, 6]
+        } else {
+            &[0, 2, 3, 4, 5]
+        };
+        for &i in outputs {
             assert!(
                 written(i),
                 "{cell}, {hidden} units: output {i} is all zeros"
@@ -672,9 +701,21 @@ mod tests {
     }
 
     #[test]
-    fn every_instruction_set_gives_the_scalar_codes_bits() {
+    fn the_cpus_instruction_sets_give_the_scalar_codes_bits() {
         // 16 and 32 units run sixteen lanes wide under AVX-512 where the CPU has it; 8 runs
         // eight wide under AVX2, and 12 leaves four units to the scalar tail.
+        #[cfg(target_arch = "x86_64")]
+        for hidden in [8, 12, 16, 32] {
+            let expected = if pulp::x86::V4::try_new().is_some() && hidden % 16 == 0 {
+                16
+            } else if pulp::x86::V3::try_new().is_some() {
+                8
+            } else {
+                continue;
+            };
+            let lanes = vectorized_or_scalar(false, hidden, LaneCount);
+            assert_eq!(lanes, expected, "{hidden} units");
+        }
         for hidden in [8, 12, 16, 32] {
             assert_same_bits::<GruCell>(hidden);
             assert_same_bits::<LstmCell>(hidden);

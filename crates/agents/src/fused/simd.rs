@@ -3,8 +3,9 @@
 //! [`pulp::WithSimd`] kernel, run through [`vectorized`] for the instruction set they suit.
 
 /// Runs `kernel` compiled for AVX2 and FMA where the CPU has them, else for the widest
-/// instruction set it has. The kernels' loops are shaped for eight lanes: under AVX-512 their
-/// windows of 40 left a slow remainder, and attention ran slower.
+/// instruction set it has. For kernels whose loops are shaped for eight lanes (the dense
+/// layers'), and for those of [`vectorized_along`] whose lengths would leave AVX-512 a
+/// remainder (attention's windows of 40 ran slower).
 pub(super) fn vectorized<K: pulp::WithSimd>(kernel: K) -> K::Output {
     #[cfg(target_arch = "x86_64")]
     if let Some(simd) = pulp::x86::V3::try_new() {
