@@ -41,9 +41,13 @@ RUN apt-get update \
     && useradd --system --uid 10001 --home-dir /var/lib/polab --create-home polab
 USER 10001
 WORKDIR /var/lib/polab
+# mimalloc keeps the pages it frees: a sequence layer's update frees and reallocates the same
+# large buffers every step, and returning them made the kernel zero them again each time
+# (docs/performance.md, "mimalloc's purging").
 ENV POLAB_PYTHON=/opt/gym/bin/python \
     POLAB_WORK_DIR=/var/lib/polab/work \
-    MUJOCO_GL=disable
+    MUJOCO_GL=disable \
+    MIMALLOC_PURGE_DELAY=-1
 # SIGTERM: the worker checkpoints its jobs, hands them back to the queue and exits 0; give it
 # the time to (docker stop -t, Kubernetes terminationGracePeriodSeconds).
 STOPSIGNAL SIGTERM

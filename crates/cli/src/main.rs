@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 /// The update frees tensors on other threads than made them; glibc's per-thread arenas then
-/// trimmed and refaulted pages (README, "Learner speed"), mimalloc keeps them.
+/// trimmed and refaulted pages (docs/performance.md), mimalloc keeps them.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
