@@ -511,7 +511,7 @@ mod tests {
     #[test]
     fn stacked_attention_blocks_match_burns_output_and_gradients() {
         let device = Device::flex().autodiff();
-        device.seed(23);
+        let _draws = crate::seeded(&device, 23);
         for (blocks, [batch, len, dim, width], residual) in [
             (1, [4, 1, 3, 4], false),
             (2, [6, 7, 3, 5], true),

@@ -18,6 +18,7 @@ mod schedule;
 mod target;
 pub mod train;
 
+use backend::seeded;
 pub use backend::{Backend, threads};
 pub use checkpoint::checkpoint_dir;
 pub use encoder::{EncoderConfig, EncoderKind, PositionEmbedding};

@@ -210,6 +210,8 @@ mod tests {
     #[test]
     fn every_encoder_gives_the_heads_the_right_shapes() {
         let device = Device::flex();
+        // Seeded only so that its draws leave other tests' alone.
+        let _draws = crate::seeded(&device, 1);
         let kinds = [
             EncoderKind::Mlp,
             EncoderKind::Lstm,
@@ -260,7 +262,7 @@ mod tests {
     #[test]
     fn attention_sees_the_order_of_frames_only_with_a_position_embedding() {
         let device = Device::flex();
-        device.seed(3);
+        let _draws = crate::seeded(&device, 3);
         let frames: Vec<f32> = (0..12).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut reversed = Vec::new();
         for f in frames.chunks(3).rev() {

@@ -317,14 +317,8 @@ impl Sac {
         device: &Device,
         seed: u64,
     ) -> Result<Self, SacError> {
-        // Burn draws initial weights from one process-wide generator: seeding it and drawing
-        // every weight under one lock keeps learners built on parallel threads (tests, a worker
-        // running several jobs) reproducible.
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        device.seed(seed);
+        // Every initial weight is drawn under the one lock on Burn's generator.
+        let _draws = crate::seeded(device, seed);
         config.validate()?;
         let base = device.clone();
         let ad = base.clone().autodiff();

@@ -66,6 +66,8 @@ mod tests {
     #[test]
     fn polyak_moves_each_target_parameter_tau_of_the_way_to_its_online_twin() {
         let device = Device::flex().autodiff();
+        // Seeded only so that its draws leave other tests' alone.
+        let _draws = crate::seeded(&device, 1);
         let online = LinearConfig::new(3, 2).init(&device);
         let target = online.valid();
         // Make the online layer differ from the target by a known amount.

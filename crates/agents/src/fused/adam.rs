@@ -162,7 +162,7 @@ mod tests {
     #[test]
     fn adam_in_one_pass_steps_as_burns_adam_does() {
         let device = Device::flex().autodiff();
-        device.seed(7);
+        let _draws = crate::seeded(&device, 7);
         let start = LinearConfig::new(5, 3).init(&device);
         let before = values(&start);
         let mut ours = (start.clone(), Adam::optimizer(1e-8));
@@ -188,7 +188,7 @@ mod tests {
     #[test]
     fn one_pass_and_tensor_operations_give_the_same_step() {
         let device = Device::flex();
-        device.seed(9);
+        let _draws = crate::seeded(&device, 9);
         let normal = Distribution::Normal(0.0, 1.0);
         let draw = || Tensor::<2>::random([4, 7], normal, &device);
         let (param, grad, m) = (draw(), draw(), draw());

@@ -581,7 +581,7 @@ pub(crate) mod tests {
     #[test]
     fn the_fused_gru_matches_burns_output_and_gradients() {
         let device = Device::flex().autodiff();
-        device.seed(11);
+        let _draws = crate::seeded(&device, 11);
         for [batch, len, dim, hidden] in SIZES {
             let gru = GruConfig::new(dim, hidden, true).init(&device);
             let size = [batch, len, dim, hidden];
@@ -592,7 +592,7 @@ pub(crate) mod tests {
     #[test]
     fn the_fused_lstm_matches_burns_output_and_gradients() {
         let device = Device::flex().autodiff();
-        device.seed(17);
+        let _draws = crate::seeded(&device, 17);
         for [batch, len, dim, hidden] in SIZES {
             let lstm = LstmConfig::new(dim, hidden, true).init(&device);
             let size = [batch, len, dim, hidden];
@@ -603,7 +603,7 @@ pub(crate) mod tests {
     #[test]
     fn fused_attention_matches_burns_output_and_gradient() {
         let device = Device::flex().autodiff();
-        device.seed(13);
+        let _draws = crate::seeded(&device, 13);
         // (70, 4, 3, 2) splits into two pieces of rows; (2, 41, 2, 19) has a window and heads
         // that no vector width divides, so every product ends in a remainder.
         let cases = [
@@ -637,7 +637,7 @@ pub(crate) mod tests {
     #[test]
     fn the_fused_dense_layer_matches_burns_output_and_gradients() {
         let device = Device::flex().autodiff();
-        device.seed(19);
+        let _draws = crate::seeded(&device, 19);
         let normal = Distribution::Normal(0.0, 1.0);
         for (batch, input, output) in [(5, 3, 4), (256, 49, 256), (7, 256, 1)] {
             for relu in [true, false] {
@@ -675,7 +675,7 @@ pub(crate) mod tests {
     fn a_frozen_dense_layer_passes_the_gradient_to_its_input_alone() {
         // As the actor's loss uses the critics: weights not tracked, the action tracked.
         let device = Device::flex().autodiff();
-        device.seed(23);
+        let _draws = crate::seeded(&device, 23);
         let layer = burn::nn::LinearConfig::new(6, 5).init(&device).no_grad();
         let x = Tensor::<2>::random([4, 6], Distribution::Normal(0.0, 1.0), &device).require_grad();
         let [fused, plain] = [dense, unfused_dense].map(|layer_on| {
@@ -697,10 +697,11 @@ pub(crate) mod tests {
     #[test]
     fn gradients_that_vanish_over_long_windows_are_zero_and_match_burns() {
         // Through 300 steps of a small recurrent layer, the gradient of the window's first
-        // frames shrinks past f32's normal range; attention's weights do where one score
-        // leads by far.
+        // frames shrinks past f32's normal range (with these weights: some draws hold an LSTM's
+        // forget gate near one, and it remembers all 300); attention's weights do where one
+        // score leads by far.
         let device = Device::flex().autodiff();
-        device.seed(29);
+        let _draws = crate::seeded(&device, 29);
         let normal = Distribution::Normal(0.0, 1.0);
         let [batch, len, dim, hidden] = [2, 300, 3, 4];
         let window = Tensor::<3>::random([batch, len, dim], normal, &device).require_grad();
@@ -750,7 +751,7 @@ pub(crate) mod tests {
     #[test]
     fn the_fused_gru_runs_without_autodiff_too() {
         let device = Device::flex();
-        device.seed(5);
+        let _draws = crate::seeded(&device, 5);
         let gru = GruConfig::new(3, 6, true).init(&device);
         let window = Tensor::<3>::random([2, 9, 3], Distribution::Normal(0.0, 1.0), &device);
         assert_close(
