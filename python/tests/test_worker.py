@@ -164,7 +164,7 @@ def test_a_rerun_after_the_worker_was_killed_holds_each_epoch_once(tmp_path):
         {
             "name": "killed worker",
             "command": [sys.executable, str(script)],
-            "config": {"steps": 4000, "pause": 0.3},
+            "config": {"steps": 4000, "pause": 0.5},
         }
     )
 

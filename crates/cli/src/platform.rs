@@ -421,16 +421,20 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             experiment.id,
             experiment.jobs.total()
         );
-        let work = std::env::temp_dir().join("polab-demo");
+        let work = demo_work_dir(&args.database.url());
         let workers =
             local_workers(&store, &base, 2, "demo", &work, args.exit_when_done, &stop).await?;
-        wait_for(&submitter, experiment.id, &stop).await?;
+        let ended = wait_for(&submitter, experiment.id, &stop).await?;
         print_results(&submitter, experiment.id).await?;
         if !args.exit_when_done {
             outln!("serving on {base}/api/ until Ctrl-C");
         }
         for w in workers {
             w.await??;
+        }
+        if ended.jobs.finished() {
+            // No job is left to resume from its checkpoints.
+            let _ = std::fs::remove_dir_all(&work);
         }
         if args.exit_when_done {
             // The workers are done; stop the server too.
@@ -441,6 +445,16 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// The demo's workers' directories, one set per database: job ids count from one in each, so
+/// that demos on two databases at once (a test beside a user's) would share job directories.
+/// The same database's demo, restarted, finds its handed-back jobs' checkpoints again.
+fn demo_work_dir(database_url: &str) -> PathBuf {
+    use std::hash::{Hash, Hasher};
+    let mut hasher = std::hash::DefaultHasher::new();
+    database_url.hash(&mut hasher);
+    std::env::temp_dir().join(format!("polab-demo-{:016x}", hasher.finish()))
 }
 
 /// Workers of this process for the server at `base` on `store`: `count` of them, named
@@ -535,4 +549,16 @@ async fn print_results(client: &Client, experiment: ExperimentId) -> anyhow::Res
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::demo_work_dir;
+
+    #[test]
+    fn each_database_has_its_own_demo_directories() {
+        let [a, b] = ["sqlite:///data/a.db", "sqlite:///data/b.db"].map(demo_work_dir);
+        assert_ne!(a, b);
+        assert_eq!(a, demo_work_dir("sqlite:///data/a.db"), "found again");
+    }
 }

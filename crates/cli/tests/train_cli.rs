@@ -289,12 +289,12 @@ fn a_second_ctrl_c_ends_the_run_at_once() {
 fn a_signal_ends_the_final_evaluation_and_resume_evaluates_again_logging_each_episode_once() {
     let dir = scratch("final");
     // The header, two training episodes, the epoch's test episode and five of the final ones.
-    let (stopped, out) = trained_until_signalled(&dir, &one_epoch(1, 2000), 9, &["TERM"]);
+    let (stopped, out) = trained_until_signalled(&dir, &one_epoch(1, 5000), 9, &["TERM"]);
     let err = stderr(&stopped);
     assert_eq!(stopped.status.code(), Some(1), "{err}");
     assert!(err.contains("stopped by a signal at step 40"), "{err}");
     assert!(
-        episodes_in(&out) < 1 + 2 + 1 + 2000,
+        episodes_in(&out) < 1 + 2 + 1 + 5000,
         "the evaluation was cut short"
     );
     assert_eq!(
@@ -305,7 +305,7 @@ fn a_signal_ends_the_final_evaluation_and_resume_evaluates_again_logging_each_ep
 
     let resumed = polab(&["train", "--resume", out.to_str().expect("utf-8")]);
     assert!(resumed.status.success(), "{}", stderr(&resumed));
-    assert_eq!(episodes_in(&out), 1 + 2 + 1 + 2000, "each episode once");
+    assert_eq!(episodes_in(&out), 1 + 2 + 1 + 5000, "each episode once");
     assert_eq!(event_steps(&out, "finished"), [40]);
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }

@@ -3,7 +3,6 @@
 //! OpenAPI document. Workers here are scripted clients; real training is tested by the runner.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::time::Duration;
 
 use polab_api::{
     Batch, ClaimRequest, Client, ExecutionFilter, ExecutionState, Finish, Heartbeat, JobState,
@@ -151,12 +150,8 @@ async fn eight_workers_racing_for_200_jobs_run_each_exactly_once() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
-    let settings = || Settings {
-        lease: Duration::from_millis(600),
-        ..Settings::default()
-    };
     for dialect in DIALECTS {
-        let (s, _db) = server(dialect, settings()).await;
+        let (s, _db) = server(dialect, Settings::default()).await;
         let e = submit(
             &s,
             json!({"name": "lease", "config": {"env": "A"}, "max_attempts": 2}),
@@ -184,7 +179,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
             .await
             .expect("upload");
         // Worker a goes silent; its lease runs out and b takes the job over.
-        tokio::time::sleep(Duration::from_millis(1200)).await;
+        s.store.lapse_all_leases().await.expect("lapsed");
         let second = claim_one(&s, "b").await;
         assert_eq!((second.job_id, second.attempt), (first.job_id, 2));
         for err in [
@@ -277,7 +272,7 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
         )
         .await;
         claim_one(&s, "c").await;
-        tokio::time::sleep(Duration::from_millis(1200)).await;
+        s.store.lapse_all_leases().await.expect("lapsed");
         assert!(
             s.worker
                 .claim(&claim_request("d"))

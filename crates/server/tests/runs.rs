@@ -2,8 +2,6 @@
 //! configuration is the program's own, and runs started outside the queue by their own script;
 //! both report with a token that only their attempt holds.
 
-use std::time::Duration;
-
 use polab_api::{
     Batch, Client, ClientError, ExecutionFilter, Finish, Heartbeat, JobState, Outcome, Point,
     RunRequest, RunStarted,
@@ -164,13 +162,9 @@ async fn a_run_outside_the_queue_reports_with_its_attempts_token_alone() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_run_whose_lease_runs_out_fails_and_never_returns_to_the_queue() {
     for dialect in DIALECTS {
-        let settings = Settings {
-            lease: Duration::from_millis(200),
-            ..Settings::default()
-        };
-        let (s, _db) = server(dialect, settings).await;
+        let (s, _db) = server(dialect, Settings::default()).await;
         let (run, client) = start(&s, json!({})).await;
-        tokio::time::sleep(Duration::from_millis(400)).await;
+        s.store.lapse_all_leases().await.expect("lapsed");
         s.store.expire_leases().await.expect("expired");
         let job = s.store.job(run.job_id).await.expect("the job");
         assert_eq!(job.state, JobState::Failed, "{dialect:?}");

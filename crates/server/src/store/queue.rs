@@ -132,6 +132,19 @@ impl Store {
         )
     }
 
+    /// Runs every running lease out now, as a worker gone silent past its lease would: tests
+    /// of expiry that wait out no clock.
+    #[cfg(feature = "testing")]
+    pub async fn lapse_all_leases(&self) -> Result<u64> {
+        Ok(
+            sqlx::query("UPDATE jobs SET lease_until = 0 WHERE state = $1")
+                .bind(JobState::Running.as_str())
+                .execute(&self.pool)
+                .await?
+                .rows_affected(),
+        )
+    }
+
     /// Leases the next job the worker may run (highest priority, then oldest), or none.
     pub async fn claim(&self, request: &ClaimRequest, lease: Duration) -> Result<Option<Claim>> {
         if request.worker.trim().is_empty() {
