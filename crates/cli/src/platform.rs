@@ -447,8 +447,8 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     })
 }
 
-/// The demo's workers' directories, one set per database: job ids count from one in each, so
-/// that demos on two databases at once (a test beside a user's) would share job directories.
+/// The demo's workers' directories, one set per database: job ids count from one in each, and
+/// demos on two databases at once (a test beside a user's) would otherwise share job directories.
 /// The same database's demo, restarted, finds its handed-back jobs' checkpoints again.
 fn demo_work_dir(database_url: &str) -> PathBuf {
     use std::hash::{Hash, Hasher};
