@@ -179,7 +179,11 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
             .await
             .expect("upload");
         // Worker a goes silent; its lease runs out and b takes the job over.
-        s.store.lapse_all_leases().await.expect("lapsed");
+        assert_eq!(
+            s.store.lapse_all_leases().await.expect("lapsed"),
+            1,
+            "one job runs"
+        );
         let second = claim_one(&s, "b").await;
         assert_eq!((second.job_id, second.attempt), (first.job_id, 2));
         for err in [
@@ -272,7 +276,11 @@ async fn an_expired_lease_requeues_the_job_and_fences_out_the_old_attempt() {
         )
         .await;
         claim_one(&s, "c").await;
-        s.store.lapse_all_leases().await.expect("lapsed");
+        assert_eq!(
+            s.store.lapse_all_leases().await.expect("lapsed"),
+            1,
+            "one job runs"
+        );
         assert!(
             s.worker
                 .claim(&claim_request("d"))

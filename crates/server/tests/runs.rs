@@ -164,7 +164,11 @@ async fn a_run_whose_lease_runs_out_fails_and_never_returns_to_the_queue() {
     for dialect in DIALECTS {
         let (s, _db) = server(dialect, Settings::default()).await;
         let (run, client) = start(&s, json!({})).await;
-        s.store.lapse_all_leases().await.expect("lapsed");
+        assert_eq!(
+            s.store.lapse_all_leases().await.expect("lapsed"),
+            1,
+            "one job runs"
+        );
         s.store.expire_leases().await.expect("expired");
         let job = s.store.job(run.job_id).await.expect("the job");
         assert_eq!(job.state, JobState::Failed, "{dialect:?}");
